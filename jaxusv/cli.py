@@ -1,0 +1,101 @@
+"""Command line: ``jaxusv simulate | convergence ...`` (also ``python -m jaxusv``).
+
+Errors in the input end in one line on stderr naming the culprit and a non-zero
+exit status; ``--traceback`` shows the Python traceback instead.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .config import ConfigError, load_config, parse_assignments
+from .io import OutputError
+
+EXIT_INPUT = 2
+
+
+def _common(p: argparse.ArgumentParser, out: bool = True) -> None:
+    p.add_argument("config", help="TOML run definition (see sweeps/)")
+    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config key, e.g. --set controller.law=rc (repeatable)")
+    if out:
+        p.add_argument("--out", required=True, help="output directory")
+        p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jaxusv", description=__doc__.splitlines()[0])
+    ap.add_argument("--traceback", action="store_true", help="show Python tracebacks on errors")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="run one config; writes summary.json and trajectories.npz")
+    _common(p)
+
+    p = sub.add_parser("convergence", help="rerun a config at dt, dt/2, dt/4, dt/8 and show how results move")
+    _common(p, out=False)
+    p.add_argument("--levels", type=int, default=4, help="number of dt halvings + 1 (default 4)")
+    p.add_argument("--json", metavar="FILE", help="also write the study as JSON")
+
+    from . import commands
+
+    commands.register(sub, _common)
+    return ap
+
+
+def _load(args):
+    return load_config(args.config, parse_assignments(args.changes))
+
+
+def cmd_simulate(args) -> int:
+    from .io import prepare_dir, write_run
+    from .simulate import simulate
+
+    cfg = _load(args)
+    out = prepare_dir(args.out, args.force)
+    res = simulate(cfg)
+    write_run(out, res)
+    if not args.quiet:
+        m = res.metrics
+        fmt = lambda a: "[" + ", ".join(f"{x:.4g}" for x in a) + "]"
+        print(f"{cfg.controller.law} {cfg.controller.sampling} dt={cfg.simulation.dt:g}s "
+              f"t_final={cfg.simulation.t_final:g}s: rms_tau={fmt(m['rms_tau'][0])} "
+              f"in_region={m['in_region_fraction'][0]:.3f} wall={res.wall_time_s:.2f}s -> {out}")
+    return 0
+
+
+def cmd_convergence(args) -> int:
+    from .convergence import format_study, study
+    from .io import write_json
+
+    cfg = _load(args)
+    result = study(cfg, levels=args.levels, progress=not args.quiet)
+    print(format_study(result))
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+COMMANDS = {"simulate": cmd_simulate, "convergence": cmd_convergence}
+
+
+def main(argv=None) -> int:
+    from . import commands
+
+    ap = _parser()
+    args = ap.parse_args(argv)
+    handler = COMMANDS.get(args.command) or commands.HANDLERS[args.command]
+    try:
+        return handler(args)
+    except (ConfigError, OutputError) as e:
+        if args.traceback:
+            raise
+        print(f"jaxusv: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("jaxusv: interrupted; results already written are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

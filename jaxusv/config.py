@@ -1,0 +1,339 @@
+"""TOML configuration: parsed and validated once, at the edge, into frozen dataclasses
+(SPEC §9).  Every key has the ``paper`` preset's default; an unknown key, a wrong
+type or length, a non-finite number or an infeasible value raises
+:class:`ConfigError` naming the key and what is allowed.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Optional, Union
+
+from . import vessel as vs
+
+PI = math.pi
+
+
+class ConfigError(ValueError):
+    """A configuration problem, phrased as one line that names the key."""
+
+
+def _vec(n, default=None, **meta):
+    return field(default=tuple(default) if default is not None else None, metadata={"len": n, **meta})
+
+
+def _opt(default, **meta):
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class Simulation:
+    t_final: float = _opt(200.0, positive=True)
+    dt: float = _opt(0.005, positive=True)
+    record_every: int = _opt(100, positive=True)
+    precision: str = _opt("float64", choices=("float64", "float32"))
+    seed: int = _opt(0, nonnegative=True)
+    divergence_bound: float = _opt(100.0, positive=True)
+
+
+@dataclass(frozen=True)
+class Vessel:
+    preset: str = _opt("paper", choices=tuple(vs.PRESETS))
+    overrides: Mapping[str, float] = field(default_factory=dict)
+
+    def params(self) -> vs.VesselParams:
+        return vs.preset(self.preset, **self.overrides)
+
+
+@dataclass(frozen=True)
+class Initial:
+    eta: tuple = _vec(3, (-10.0, -10.0, 0.0))
+    nu: tuple = _vec(3, (0.0, 0.0, 0.0))
+    theta_hat: Union[tuple, str] = _vec(8, (0.0,) * 8, choices=("true",))  # R9
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    kind: str = _opt("paper", choices=("paper", "line"))
+    speed: float = 0.4
+    amplitude: float = 100.0
+    frequency: float = 0.01
+    phase_time: float = 80.0  # R3
+    t_switch: float = 200.0
+    curve_yaw: str = _opt("tangent", choices=("tangent", "printed"))  # R4
+
+
+@dataclass(frozen=True)
+class Region:
+    radius: float = _opt(2.0, positive=True)
+    yaw_bound: float = _opt(PI / 36, positive=True)
+    scaling: tuple = _vec(3, (1.0, 1.0, 1.0), positive=True)
+
+    def bounds(self):
+        return (self.radius, self.radius, self.yaw_bound)
+
+
+@dataclass(frozen=True)
+class Controller:
+    law: str = _opt("nttc", choices=("nttc", "rc"))
+    kp: tuple = _vec(3, (2.0, 2.0, 400.0), positive=True)
+    eps: float = _opt(5.0, positive=True)
+    beta: tuple = _vec(3, (10.0, 10.0, 1000.0), positive=True)
+    gamma: tuple = _vec(8, (7.5e-9, 2e-8, 4e-9, 1.5e-7, 1e-8, 1.5e-8, 1e-8, 1.5e-7), nonnegative=True)
+    omega: tuple = _vec(3, (0.5, 0.5, 0.5))
+    sigma: tuple = _vec(3, (0.1, 0.1, 0.001745))  # R8: sigma_3 read as 0.1 degree
+    ks: Optional[tuple] = _vec(3, None)            # R7: default ln(1+omega)/(R-sigma)
+    tau_max: tuple = _vec(3, (20.0, 15.0, 15.0), positive=True)
+    sampling: str = _opt("continuous", choices=("continuous", "sampled"))  # R13
+    period: float = _opt(0.005, positive=True)
+
+    def ks_bound(self, region: Region) -> tuple:
+        return tuple(math.log1p(o) / (R - s) for o, s, R in zip(self.omega, self.sigma, region.bounds()))
+
+    def ks_resolved(self, region: Region) -> tuple:
+        return self.ks if self.ks is not None else self.ks_bound(region)
+
+
+@dataclass(frozen=True)
+class Actuator:
+    time_constant: tuple = _vec(3, (0.0, 0.0, 0.0), nonnegative=True)  # R14
+
+
+@dataclass(frozen=True)
+class Waves:
+    enabled: bool = False
+    sigma: float = _opt(0.5, nonnegative=True)
+    lambda_: float = _opt(0.1, positive=True, key="lambda")
+    omega0: float = _opt(0.8, positive=True)
+    intensity: float = _opt(1.0, nonnegative=True)  # R11
+
+
+SECTIONS: dict[str, type] = {
+    "simulation": Simulation, "vessel": Vessel, "initial": Initial, "trajectory": Trajectory,
+    "region": Region, "controller": Controller, "actuator": Actuator, "waves": Waves,
+}
+#: Sections owned by other modules (validated there), registered by name.
+EXTRA_SECTIONS: dict[str, type] = {}
+
+
+def _key_name(f: dataclasses.Field) -> str:
+    return f.metadata.get("key", f.name)
+
+
+def _check_number(where: str, value: Any, kind: type, meta: Mapping) -> Any:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if kind is int:
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            value = int(value)
+    else:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be a finite number, got {value!r}")
+    if meta.get("positive") and not value > 0:
+        raise ConfigError(f"{where}: must be > 0, got {value!r}")
+    if meta.get("nonnegative") and not value >= 0:
+        raise ConfigError(f"{where}: must be >= 0, got {value!r}")
+    return value
+
+
+def _check_value(where: str, value: Any, f: dataclasses.Field, hint: Any) -> Any:
+    meta = f.metadata
+    choices = meta.get("choices")
+    if "len" in meta:
+        if isinstance(value, str) and choices and value in choices:
+            return value
+        if not isinstance(value, (list, tuple)):
+            extra = f" or one of {list(choices)}" if choices else ""
+            raise ConfigError(f"{where}: expected a list of {meta['len']} numbers{extra}, got {value!r}")
+        if len(value) != meta["len"]:
+            raise ConfigError(f"{where}: expected {meta['len']} values, got {len(value)}")
+        return tuple(_check_number(f"{where}[{i}]", v, float, meta) for i, v in enumerate(value))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str) or (choices and value not in choices):
+            raise ConfigError(f"{where}: got {value!r}; allowed: {', '.join(map(repr, choices or ()))}")
+        return value
+    return _check_number(where, value, hint, meta)
+
+
+def parse_section(name: str, cls: type, raw: Any):
+    """Validate one section's table into its dataclass (no cross-field checks)."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"[{name}]: expected a table, got {raw!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {_key_name(f): f for f in dataclasses.fields(cls) if f.name != "overrides"}
+    values, overrides = {}, {}
+    for key, value in raw.items():
+        where = f"{name}.{key}"
+        if key in fields:
+            f = fields[key]
+            hint = hints[f.name]
+            if typing.get_origin(hint) is Union:
+                hint = next(a for a in typing.get_args(hint) if a is not type(None))
+                if typing.get_origin(hint) is Union:
+                    hint = tuple
+            values[f.name] = _check_value(where, value, f, hint)
+        elif cls is Vessel and key in vs.COEFFICIENTS:
+            overrides[key] = _check_number(where, value, float, {})
+        else:
+            allowed = list(fields) + (list(vs.COEFFICIENTS) if cls is Vessel else [])
+            raise ConfigError(f"{where}: unknown key; allowed keys in [{name}]: {', '.join(allowed)}")
+    if cls is Vessel:
+        values["overrides"] = overrides
+    return cls(**values)
+
+
+@dataclass(frozen=True)
+class Config:
+    simulation: Simulation = field(default_factory=Simulation)
+    vessel: Vessel = field(default_factory=Vessel)
+    initial: Initial = field(default_factory=Initial)
+    trajectory: Trajectory = field(default_factory=Trajectory)
+    region: Region = field(default_factory=Region)
+    controller: Controller = field(default_factory=Controller)
+    actuator: Actuator = field(default_factory=Actuator)
+    waves: Waves = field(default_factory=Waves)
+    extra: Mapping[str, Any] = field(default_factory=dict)  # e.g. [montecarlo], [tuning]
+    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    # -- construction -----------------------------------------------------------
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any]) -> "Config":
+        if not isinstance(raw, Mapping):
+            raise ConfigError("config: expected a table of sections")
+        sections, extra = {}, {}
+        for name, table in raw.items():
+            if name in SECTIONS:
+                sections[name] = parse_section(name, SECTIONS[name], table)
+            elif name in EXTRA_SECTIONS:
+                extra[name] = parse_section(name, EXTRA_SECTIONS[name], table)
+            else:
+                allowed = ", ".join(list(SECTIONS) + list(EXTRA_SECTIONS))
+                raise ConfigError(f"[{name}]: unknown section; allowed sections: {allowed}")
+        cfg = cls(**sections, extra=extra, raw=copy.deepcopy(dict(raw)))
+        cfg.check()
+        return cfg
+
+    def updated(self, changes: Mapping[str, Any]) -> "Config":
+        """A new, re-validated Config with ``{"section.key": value}`` changes applied."""
+        raw = copy.deepcopy(dict(self.raw))
+        for dotted, value in changes.items():
+            section, _, key = dotted.partition(".")
+            if not key:
+                raise ConfigError(f"{dotted}: expected section.key")
+            raw.setdefault(section, {})
+            if not isinstance(raw[section], dict):
+                raise ConfigError(f"[{section}]: expected a table")
+            raw[section][key] = value
+        return Config.from_dict(raw)
+
+    # -- cross-field feasibility -----------------------------------------------
+    def check(self) -> None:
+        from .rollout import RK4_STABILITY_BOUND, SAMPLED_STABILITY_BOUND
+
+        sim, ctl, reg = self.simulation, self.controller, self.region
+        steps = sim.t_final / sim.dt
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ConfigError(f"simulation.dt: t_final / dt = {steps:.6g} must be a whole number of steps")
+        for i, (o, s, R) in enumerate(zip(ctl.omega, ctl.sigma, reg.bounds())):
+            if not 0.0 <= o <= 1.0:
+                raise ConfigError(f"controller.omega[{i}]: must lie in [0, 1], got {o!r}")
+            if not 0.0 < s < R:
+                bound = "region.radius" if i < 2 else "region.yaw_bound"
+                raise ConfigError(f"controller.sigma[{i}]: must satisfy 0 < sigma < R = {R:.6g} ({bound}), got {s!r}")
+        if ctl.ks is not None:
+            for i, (k, kb) in enumerate(zip(ctl.ks, ctl.ks_bound(reg))):
+                if k < kb * (1 - 1e-9):
+                    raise ConfigError(f"controller.ks[{i}]: must be >= ln(1+omega)/(R-sigma) = {kb:.6g}, got {k!r}")
+        m_diag = self.vessel.params()
+        m_ii = (m_diag.m - m_diag.Xudot, m_diag.m - m_diag.Yvdot, m_diag.Iz - m_diag.Nrdot)
+        if min(m_ii) <= 0:
+            raise ConfigError(f"vessel: the inertias m - X_udot, m - Y_vdot, I_z - N_rdot must be > 0, got {m_ii}")
+        lam = max(b / m for b, m in zip(ctl.beta, m_ii))
+        if lam * sim.dt >= RK4_STABILITY_BOUND:
+            raise ConfigError(
+                f"simulation.dt: {sim.dt:g} s is unstable for RK4 with controller.beta = {list(ctl.beta)} "
+                f"(max beta_i/m_ii = {lam:.4g} 1/s); largest stable dt = {RK4_STABILITY_BOUND / lam:.6g} s")
+        for i, T in enumerate(self.actuator.time_constant):
+            if T > 0 and sim.dt / T >= RK4_STABILITY_BOUND:
+                raise ConfigError(
+                    f"actuator.time_constant[{i}]: {T:g} s is too fast for dt = {sim.dt:g} s; "
+                    f"need time_constant > {sim.dt / RK4_STABILITY_BOUND:.6g} s (or 0 for no lag)")
+        if ctl.sampling == "sampled":
+            ratio = ctl.period / sim.dt
+            if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio) or round(ratio) < 1:
+                raise ConfigError(f"controller.period: {ctl.period:g} s must be a whole number (>= 1) of dt = {sim.dt:g} s steps")
+            if lam * ctl.period >= SAMPLED_STABILITY_BOUND:
+                raise ConfigError(
+                    f"controller.period: {ctl.period:g} s is unstable for the sampled loop "
+                    f"(max beta_i/m_ii * period must be < 2); largest stable period = {SAMPLED_STABILITY_BOUND / lam:.6g} s")
+
+    # -- views ------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """The fully resolved config (every key, defaults filled in), TOML layout."""
+        out = {}
+        for name in SECTIONS:
+            sec = getattr(self, name)
+            d = {}
+            for f in dataclasses.fields(sec):
+                v = getattr(sec, f.name)
+                if f.name == "overrides":
+                    d.update(v)
+                elif v is not None:
+                    d[_key_name(f)] = list(v) if isinstance(v, tuple) else v
+            if name == "controller":
+                d["ks"] = list(sec.ks_resolved(self.region))
+            out[name] = d
+        for name, sec in self.extra.items():
+            out[name] = {(_key_name(f)): (list(getattr(sec, f.name)) if isinstance(getattr(sec, f.name), tuple)
+                                          else getattr(sec, f.name))
+                         for f in dataclasses.fields(sec) if getattr(sec, f.name) is not None}
+        return out
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: TOML syntax (``1.5``, ``[1, 2, 3]``, ``true``, ``"rc"``), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_assignments(items) -> dict:
+    """``["controller.law=rc", ...]`` -> ``{"controller.law": "rc"}``."""
+    out = {}
+    for item in items or ():
+        key, eq, value = item.partition("=")
+        if not eq or "." not in key:
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optional[Mapping[str, Any]] = None) -> Config:
+    """Read a TOML file (or take a dict; ``None`` = all defaults) and apply ``changes``."""
+    if source is None:
+        raw = {}
+    elif isinstance(source, Mapping):
+        raw = copy.deepcopy(dict(source))
+    else:
+        path = Path(source)
+        try:
+            raw = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such config file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: invalid TOML: {e}") from None
+    cfg = Config.from_dict(raw)
+    return cfg.updated(changes) if changes else cfg

@@ -1,0 +1,94 @@
+"""Per-trajectory metrics accumulated at every integration step (SPEC §10)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from . import region as rg
+
+
+class Accumulator(NamedTuple):
+    """Running sums carried through the scan."""
+
+    sum_tau2: jnp.ndarray       # (3,)
+    max_abs_tau: jnp.ndarray    # (3,)
+    tv: jnp.ndarray             # (3,) sum |tau_k - tau_k-1|
+    prev_tau: jnp.ndarray       # (3,)
+    sum_potential: jnp.ndarray  # () sum_k P(delta_eta_L)
+    n_inside: jnp.ndarray       # () int
+    n_boundary: jnp.ndarray     # () int, inside and on the boundary band
+    first_entry: jnp.ndarray    # () s, +inf until the first entry
+    n_after: jnp.ndarray        # () int, steps at or after the first entry
+    n_inside_after: jnp.ndarray  # () int
+    started: jnp.ndarray        # () bool, k > 0 (for the total variation)
+
+
+class Metrics(NamedTuple):
+    """Per-trajectory results; the first block is SPEC §9's contract."""
+
+    rms_tau: jnp.ndarray              # (3,)
+    max_abs_tau: jnp.ndarray          # (3,)
+    final_eta: jnp.ndarray            # (3,)
+    final_delta_eta: jnp.ndarray      # (3,)
+    in_region_fraction: jnp.ndarray   # ()
+    boundary_fraction: jnp.ndarray    # () among steps inside; NaN if never inside
+    first_entry_time: jnp.ndarray     # () s; NaN if never inside
+    tau_total_variation: jnp.ndarray  # (3,) per second
+    diverged: jnp.ndarray             # () bool
+    # beyond the contract
+    left_after_entry: jnp.ndarray               # () bool: outside at some step after first entry
+    in_region_fraction_after_entry: jnp.ndarray  # (); NaN if never inside
+    mean_potential: jnp.ndarray                  # () mean_k P(delta_eta_L), the tuning's region term
+
+
+def init_accumulator(dtype) -> Accumulator:
+    z3 = jnp.zeros(3, dtype)
+    zi = jnp.zeros((), jnp.int32)
+    return Accumulator(z3, z3, z3, z3, jnp.zeros((), dtype), zi, zi,
+                       jnp.asarray(jnp.inf, dtype), zi, zi, jnp.array(False))
+
+
+def accumulate(acc: Accumulator, region, kp, t, tau, d, diverged) -> Accumulator:
+    """Add step k (state at t_k, applied input tau_k, error delta_eta_k)."""
+    d_L = region.scaling * d
+    inside = rg.inside(region, d_L)
+    boundary = inside & rg.on_boundary(region, d_L)
+    first = jnp.where(inside, jnp.minimum(acc.first_entry, t), acc.first_entry)
+    after = jnp.isfinite(first)
+    one = lambda b: b.astype(jnp.int32)
+    return Accumulator(
+        sum_tau2=acc.sum_tau2 + tau**2,
+        max_abs_tau=jnp.maximum(acc.max_abs_tau, jnp.abs(tau)),
+        tv=acc.tv + jnp.where(acc.started, jnp.abs(tau - acc.prev_tau), 0.0),
+        prev_tau=tau,
+        sum_potential=acc.sum_potential + rg.potential(region, kp, d_L),
+        n_inside=acc.n_inside + one(inside),
+        n_boundary=acc.n_boundary + one(boundary),
+        first_entry=first,
+        n_after=acc.n_after + one(after),
+        n_inside_after=acc.n_inside_after + one(inside & after),
+        started=jnp.array(True),
+    )
+
+
+def finalise(acc: Accumulator, n_steps: int, t_final: float, eta_N, d_N, diverged) -> Metrics:
+    dtype = acc.sum_tau2.dtype
+    n = jnp.asarray(n_steps, dtype)
+    n_in = acc.n_inside.astype(dtype)
+    n_after = acc.n_after.astype(dtype)
+    nan = jnp.asarray(jnp.nan, dtype)
+    return Metrics(
+        rms_tau=jnp.sqrt(acc.sum_tau2 / n),
+        max_abs_tau=acc.max_abs_tau,
+        final_eta=eta_N,
+        final_delta_eta=d_N,
+        in_region_fraction=n_in / n,
+        boundary_fraction=jnp.where(acc.n_inside > 0, acc.n_boundary.astype(dtype) / jnp.maximum(n_in, 1), nan),
+        first_entry_time=jnp.where(jnp.isfinite(acc.first_entry), acc.first_entry, nan),
+        tau_total_variation=acc.tv / jnp.asarray(t_final, dtype),
+        diverged=diverged,
+        left_after_entry=acc.n_inside_after < acc.n_after,
+        in_region_fraction_after_entry=jnp.where(acc.n_after > 0, acc.n_inside_after.astype(dtype) / jnp.maximum(n_after, 1), nan),
+        mean_potential=acc.sum_potential / n,
+    )

@@ -1,0 +1,64 @@
+"""Desired moving region: objective functions, potential and region error (Eqs. 3-11)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class RegionParams(NamedTuple):
+    radius: float       # R_p, m
+    yaw_bound: float    # R_yaw, rad
+    scaling: jnp.ndarray  # diag(L) (3,), constant (L_dot = 0)
+
+
+def bounds(region: RegionParams):
+    """R = [R_p, R_p, R_yaw] (3,)."""
+    return jnp.stack([region.radius, region.radius, region.yaw_bound])
+
+
+def wrap_angle(a):
+    """Wrap to (-pi, pi]."""
+    return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
+
+
+def delta_eta(eta, eta0):
+    """eta - eta0 with the yaw error wrapped to (-pi, pi] (3,)."""
+    d = eta - eta0
+    return d.at[2].set(wrap_angle(d[2]))
+
+
+def objectives(region: RegionParams, d_L):
+    """[f1, f3] at delta_eta_L (Eq. 4; f2 == f1 as printed, R2)."""
+    f1 = d_L[0] ** 2 + d_L[1] ** 2 - region.radius**2
+    f3 = d_L[2] ** 2 - region.yaw_bound**2
+    return f1, f3
+
+
+def potential(region: RegionParams, kp, d_L):
+    """P(delta_eta_L) = sum_i k_pi/2 max(0, f_i)^2 (Eqs. 7-9), with f2 = f1."""
+    f1, f3 = objectives(region, d_L)
+    return 0.5 * (kp[0] + kp[1]) * jnp.maximum(f1, 0.0) ** 2 + 0.5 * kp[2] * jnp.maximum(f3, 0.0) ** 2
+
+
+def region_error(region: RegionParams, kp, d_L):
+    """Xi_e = sum_i k_pi max(0, f_i) (df_i/d delta_eta_L)^T (Eq. 11) (3,)."""
+    f1, f3 = objectives(region, d_L)
+    a = (kp[0] + kp[1]) * jnp.maximum(f1, 0.0) * 2.0
+    b = kp[2] * jnp.maximum(f3, 0.0) * 2.0
+    return jnp.stack([a * d_L[0], a * d_L[1], b * d_L[2]])
+
+
+def inside(region: RegionParams, d_L):
+    """True where f1 <= 0 and f3 <= 0."""
+    f1, f3 = objectives(region, d_L)
+    return (f1 <= 0) & (f3 <= 0)
+
+
+def on_boundary(region: RegionParams, d_L, band: float = 0.95):
+    """|dp_L| in [band R_p, R_p] or |dpsi_L| in [band R_yaw, R_yaw] (SPEC §10)."""
+    dp2 = d_L[0] ** 2 + d_L[1] ** 2  # compared squared: no sqrt on any traced path
+    dpsi = jnp.abs(d_L[2])
+    pos = (dp2 >= (band * region.radius) ** 2) & (dp2 <= region.radius**2)
+    yaw = (dpsi >= band * region.yaw_bound) & (dpsi <= region.yaw_bound)
+    return pos | yaw

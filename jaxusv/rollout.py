@@ -1,0 +1,284 @@
+"""Closed-loop rollout: fixed-step RK4 under ``lax.scan`` with metrics accumulated at
+every step (SPEC §7, §10).
+
+``rollout(settings, params, key)`` simulates one trajectory.  It is pure: batch it
+with ``jax.vmap`` over ``params`` (a batched :class:`Params` with an ``in_axes``
+pytree) and ``key`` -- see :mod:`jaxusv.batch`.
+
+Time grid: t_k = k dt, k = 0..N.  Step k applies ``tau_k`` over [t_k, t_k+1):
+in continuous mode the law is re-evaluated at every RK4 stage and ``tau_k`` is its
+value at the first stage; in sampled mode (R13) it is the held output.  Metrics use
+the states x_k and inputs tau_k of k = 0..N-1.  Samples are recorded at
+k = 0, record_every, 2 record_every, ..., up to N.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from . import metrics as mt
+from . import region as rg
+from . import trajectory as tj
+from . import waves as wv
+from .control import Gains, control
+from .region import RegionParams
+from .trajectory import TrajectoryParams
+from .vessel import VesselParams, eta_dot, solve_mass, coriolis_matrix, damping_matrix
+
+#: RK4's stability interval on the negative real axis is about (-2.785, 0); the
+#: SPEC states the bound as 2.78 and so do we (R12).
+RK4_STABILITY_BOUND = 2.78
+#: A sampled (zero-order-hold) loop is refused when max beta_i/m_ii * period >= 2 (R13).
+SAMPLED_STABILITY_BOUND = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Static settings: anything that changes shapes, branches or step counts."""
+
+    law: str = "nttc"                # "nttc" | "rc"
+    trajectory: str = "paper"        # "paper" | "line"
+    curve_yaw: str = "tangent"       # "tangent" | "printed" (R4)
+    trajectory_fn: Optional[Callable] = None  # user eta0(params, t, eta); overrides ``trajectory``
+    dt: float = 0.005                # s
+    n_steps: int = 40_000            # N = t_final / dt
+    record_every: int = 100
+    sampling: str = "continuous"     # "continuous" | "sampled" (R13)
+    period_steps: int = 1            # control period in steps (sampled mode)
+    waves: bool = False
+    wave_hold: int = 1               # steps the wave force is held (1 = one step, SPEC §6)
+    lag: bool = False                # actuator lag present (R14)
+    dtype: str = "float64"
+    divergence_bound: float = 100.0  # |nu_i| above this (m/s, rad/s) counts as diverged
+    record: bool = True              # keep the decimated time series
+
+    @property
+    def t_final(self) -> float:
+        return self.n_steps * self.dt
+
+    @property
+    def n_samples(self) -> int:
+        return self.n_steps // self.record_every + 1
+
+    def eta0_fn(self):
+        return tj.resolve(self.trajectory, self.curve_yaw, self.trajectory_fn)
+
+
+class InitialState(NamedTuple):
+    eta: jnp.ndarray        # (3,)
+    nu: jnp.ndarray         # (3,)
+    theta_hat: jnp.ndarray  # (8,)
+
+
+class Params(NamedTuple):
+    """Every number of a run that may be batched or differentiated."""
+
+    vessel: VesselParams
+    trajectory: TrajectoryParams
+    region: RegionParams
+    gains: Gains
+    waves: wv.WaveParams
+    time_constant: jnp.ndarray  # (3,) actuator lag T (R14), 0 = none
+    initial: InitialState
+
+
+class Plant(NamedTuple):
+    """The continuous ODE state integrated by RK4."""
+
+    eta: jnp.ndarray
+    nu: jnp.ndarray
+    theta_hat: jnp.ndarray
+    tau_act: jnp.ndarray  # actuator output (R14); unused without lag
+
+
+class State(NamedTuple):
+    plant: Plant
+    wave: jnp.ndarray           # (3, 2) wave filter states
+    held_tau: jnp.ndarray       # (3,) sampled-mode hold
+    held_theta_dot: jnp.ndarray  # (8,)
+    diverged: jnp.ndarray       # () bool, sticky
+
+
+class Record(NamedTuple):
+    t: jnp.ndarray
+    eta: jnp.ndarray
+    nu: jnp.ndarray
+    tau: jnp.ndarray
+    delta_eta: jnp.ndarray
+    theta_hat: jnp.ndarray
+
+
+class Rollout(NamedTuple):
+    metrics: mt.Metrics
+    record: Optional[Record]
+    final: State
+
+
+def cast(params: Params, dtype) -> Params:
+    """All leaves as arrays of ``dtype``."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+
+
+def stability_limit(beta, m_diag) -> jnp.ndarray:
+    """max_i beta_i / m_ii (1/s): |lambda| of the fastest velocity loop (R12)."""
+    return jnp.max(jnp.asarray(beta) / jnp.asarray(m_diag))
+
+
+def _law(s: Settings, p: Params, t, plant: Plant):
+    return control(s.law, s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains,
+                   t, plant.eta, plant.nu, plant.theta_hat)
+
+
+def _applied(s: Settings, p: Params, plant: Plant, tau_cmd):
+    """The force reaching the vessel: tau_act where a lag is configured (R14)."""
+    if not s.lag:
+        return tau_cmd
+    return jnp.where(p.time_constant > 0, plant.tau_act, tau_cmd)
+
+
+def _vector_field(s: Settings, p: Params, t, plant: Plant, tau_wave, held):
+    if s.sampling == "sampled":
+        tau_cmd, theta_dot = held
+    else:
+        out = _law(s, p, t, plant)
+        tau_cmd, theta_dot = out.tau, out.theta_hat_dot
+    tau = _applied(s, p, plant, tau_cmd)
+    if s.lag:
+        T = p.time_constant
+        lagged = T > 0
+        tau_act_dot = jnp.where(lagged, (tau_cmd - plant.tau_act) / jnp.where(lagged, T, 1.0), 0.0)
+    else:
+        tau_act_dot = jnp.zeros_like(plant.tau_act)
+    v = p.vessel
+    rhs = tau + tau_wave - coriolis_matrix(v, plant.nu) @ plant.nu - damping_matrix(v, plant.nu) @ plant.nu
+    return Plant(eta_dot(plant.eta, plant.nu), solve_mass(v, rhs), theta_dot, tau_act_dot)
+
+
+def rk4(f, t, x, dt):
+    """One classic RK4 step of x' = f(t, x) for a pytree x."""
+    add = lambda a, b, c: jax.tree_util.tree_map(lambda ai, bi: ai + c * bi, a, b)
+    k1 = f(t, x)
+    k2 = f(t + 0.5 * dt, add(x, k1, 0.5 * dt))
+    k3 = f(t + 0.5 * dt, add(x, k2, 0.5 * dt))
+    k4 = f(t + dt, add(x, k3, dt))
+    return jax.tree_util.tree_map(
+        lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
+
+
+def initial_state(s: Settings, p: Params) -> State:
+    dt = jnp.dtype(s.dtype)
+    init = p.initial
+    plant = Plant(init.eta, init.nu, init.theta_hat, jnp.zeros(3, dt))
+    return State(plant, wv.initial_state(dt), jnp.zeros(3, dt), jnp.zeros(8, dt), jnp.array(False))
+
+
+def _time(s: Settings, k):
+    return k.astype(s.dtype) * jnp.asarray(s.dt, s.dtype)
+
+
+def _prepare(s: Settings, p: Params, k, state: State) -> State:
+    """Sampled mode: at a sampling instant, evaluate the law and hold its outputs."""
+    if s.sampling != "sampled":
+        return state
+
+    def sample(st):
+        out = _law(s, p, _time(s, k), st.plant)
+        return st._replace(held_tau=out.tau, held_theta_dot=out.theta_hat_dot)
+
+    if s.period_steps == 1:
+        return sample(state)
+    return jax.lax.cond(k % s.period_steps == 0, sample, lambda st: st, state)
+
+
+def _observe(s: Settings, p: Params, k, state: State):
+    """(tau_k applied over step k, delta_eta_k) at the start of step k."""
+    t = _time(s, k)
+    plant = state.plant
+    if s.sampling == "sampled":
+        tau_cmd = state.held_tau
+        d = rg.delta_eta(plant.eta, s.eta0_fn()(p.trajectory, t, plant.eta))
+    else:
+        out = _law(s, p, t, plant)
+        tau_cmd, d = out.tau, out.delta_eta
+    return _applied(s, p, plant, tau_cmd), d
+
+
+def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State, acc: mt.Accumulator):
+    state = _prepare(s, p, k, state)
+    t = _time(s, k)
+    tau_k, d_k = _observe(s, p, k, state)
+    acc = mt.accumulate(acc, p.region, p.gains.kp, t, tau_k, d_k, state.diverged)
+
+    tau_wave = wv.force(wave_model, state.wave) if s.waves else jnp.zeros(3, s.dtype)
+    held = (state.held_tau, state.held_theta_dot)
+    plant = rk4(lambda tt, x: _vector_field(s, p, tt, x, tau_wave, held), t, state.plant, s.dt)
+
+    wave = state.wave
+    if s.waves:
+        nxt = k + 1
+        advance = lambda w: wv.step(wave_model, w, key, nxt // s.wave_hold)
+        if s.wave_hold == 1:
+            wave = advance(wave)
+        else:
+            wave = jax.lax.cond(nxt % s.wave_hold == 0, advance, lambda w: w, wave)
+
+    bad = ~(jnp.all(jnp.isfinite(plant.eta)) & jnp.all(jnp.isfinite(plant.nu))
+            & jnp.all(jnp.isfinite(plant.theta_hat))) | jnp.any(jnp.abs(plant.nu) > s.divergence_bound)
+    diverged = state.diverged | bad
+    # Freeze a diverged trajectory at its last good state so no NaN spreads.
+    plant = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), plant, state.plant)
+    return state._replace(plant=plant, wave=wave, diverged=diverged), acc
+
+
+def _sample(s: Settings, p: Params, k, state: State) -> Record:
+    state = _prepare(s, p, k, state)
+    tau, d = _observe(s, p, k, state)
+    pl = state.plant
+    return Record(_time(s, k), pl.eta, pl.nu, tau, d, pl.theta_hat)
+
+
+def _run_steps(s, p, wave_model, key, k0, n, carry, checkpoint=False):
+    def body(c, k):
+        return _step(s, p, wave_model, key, k, *c), None
+
+    if checkpoint:
+        body = jax.checkpoint(body)
+    carry, _ = jax.lax.scan(body, carry, k0 + jnp.arange(n))
+    return carry
+
+
+def rollout(s: Settings, p: Params, key, checkpoint: bool = False) -> Rollout:
+    """Simulate one trajectory.  ``key`` seeds the wave noise (unused without waves).
+
+    ``checkpoint`` rematerialises each block of ``record_every`` steps in reverse
+    mode, so memory grows with N / record_every rather than N.
+    """
+    p = cast(p, s.dtype)
+    wave_model = wv.discretise(p.waves, s.dt * s.wave_hold)
+    state = initial_state(s, p)
+    acc = mt.init_accumulator(s.dtype)
+    n_blocks, rem = divmod(s.n_steps, s.record_every)
+
+    def block(c, b):
+        k0 = b * s.record_every
+        rec = _sample(s, p, k0, c[0]) if s.record else None
+        c = _run_steps(s, p, wave_model, key, k0, s.record_every, c)
+        return c, rec
+
+    if checkpoint:
+        block = jax.checkpoint(block)
+    (state, acc), recs = jax.lax.scan(block, (state, acc), jnp.arange(n_blocks))
+    if rem:
+        state, acc = _run_steps(s, p, wave_model, key, n_blocks * s.record_every, rem, (state, acc))
+
+    record = None
+    if s.record:
+        last = _sample(s, p, jnp.asarray(n_blocks * s.record_every), state)
+        record = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
+    t_N = _time(s, jnp.asarray(s.n_steps))
+    d_N = rg.delta_eta(state.plant.eta, s.eta0_fn()(p.trajectory, t_N, state.plant.eta))
+    metrics = mt.finalise(acc, s.n_steps, s.t_final, state.plant.eta, d_N, state.diverged)
+    return Rollout(metrics, record, state)

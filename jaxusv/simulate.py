@@ -1,0 +1,68 @@
+"""Python API for single runs: config in, NumPy arrays and metrics out, no files."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from .config import Config, load_config
+from .rollout import Rollout, rollout
+from .scenario import build
+
+#: Names of the recorded time series, each (n_trajectories, n_samples, k) (t: (n_traj, n_samples)).
+RECORD_FIELDS = ("t", "eta", "nu", "tau", "delta_eta", "theta_hat")
+
+
+def trajectory_key(seed: int, index):
+    """The wave-noise key of trajectory ``index`` of a run seeded ``seed`` (R11):
+    ``fold_in(key(seed), index)``, so it does not depend on batching."""
+    return jax.random.fold_in(jax.random.key(seed), index)
+
+
+@functools.partial(jax.jit, static_argnums=(0,), static_argnames=("checkpoint",))
+def run_one(settings, params, key, checkpoint: bool = False) -> Rollout:
+    """Jitted :func:`jaxusv.rollout.rollout` (compiled once per Settings)."""
+    return rollout(settings, params, key, checkpoint=checkpoint)
+
+
+@dataclasses.dataclass
+class Result:
+    """Outcome of :func:`simulate`: one trajectory, arrays with a leading axis of 1."""
+
+    config: Config
+    metrics: dict      # name -> np.ndarray (1, ...) per-trajectory metrics
+    record: dict       # name -> np.ndarray (1, n_samples, k); empty if not recorded
+    seeds: list
+    wall_time_s: float
+
+    def __getitem__(self, name):
+        return self.record[name] if name in self.record else self.metrics[name]
+
+
+def to_numpy(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Optional[Callable] = None,
+             record: bool = True) -> Result:
+    """Run one config (a :class:`Config`, a TOML path, a dict, or None for the defaults).
+
+    ``changes`` applies ``{"section.key": value}`` overrides; ``trajectory_fn`` is an
+    optional user trajectory ``eta0(TrajectoryParams, t, eta) -> (3,)``.
+    """
+    cfg = config if isinstance(config, Config) else load_config(config)
+    if changes:
+        cfg = cfg.updated(changes)
+    settings, params = build(cfg, trajectory_fn, record)
+    seed = cfg.simulation.seed
+    start = time.perf_counter()
+    out = run_one(settings, params, trajectory_key(seed, 0))
+    out = jax.block_until_ready(out)
+    wall = time.perf_counter() - start
+    metrics = {k: np.asarray(v)[None] for k, v in out.metrics._asdict().items()}
+    rec = {k: np.asarray(v)[None] for k, v in out.record._asdict().items()} if record else {}
+    return Result(cfg, metrics, rec, [seed], wall)

@@ -1,0 +1,86 @@
+"""Reference trajectory of the moving region's centre, eta0(t, eta) (SPEC §3).
+
+A trajectory is a pure function ``eta0(params, t, eta) -> (3,)``: the centre
+[x0, y0, psi0] at time ``t``.  It may depend on the ship's pose ``eta`` (the
+line-of-sight yaw does).  Its time derivatives are taken by forward-mode
+differentiation along the flow (see :mod:`jaxusv.control`), so any smooth JAX
+function of ``(t, eta)`` works; pass your own with
+``Settings(trajectory_fn=my_fn)`` or ``jaxusv.simulate(cfg, trajectory_fn=my_fn)``.
+``my_fn`` receives the :class:`TrajectoryParams` of the config as first argument.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+#: Lower bound on the squared ship-to-centre distance in the derivative of the
+#: LOS angle (m^2).  Keeps d(psi0)/dt finite when the ship sits on the centre.
+LOS_MIN_DISTANCE_SQ = 1e-9
+
+KINDS = ("paper", "line")
+CURVE_YAWS = ("tangent", "printed")
+
+
+class TrajectoryParams(NamedTuple):
+    speed: float        # m/s, x0 = speed * t
+    amplitude: float    # K_r, m
+    frequency: float    # w, rad/s
+    phase_time: float   # s, y0 = K_r sin(w (t - phase_time)) (R3: 80 as printed)
+    t_switch: float     # s, line before, sinusoid after
+
+
+@jax.custom_jvp
+def los_angle(dy, dx):
+    """atan2(dy, dx) whose derivative guards the squared distance (R4)."""
+    return jnp.arctan2(dy, dx)
+
+
+@los_angle.defjvp
+def _los_angle_jvp(primals, tangents):
+    dy, dx = primals
+    ddy, ddx = tangents
+    d2 = jnp.maximum(dx * dx + dy * dy, LOS_MIN_DISTANCE_SQ)
+    return los_angle(dy, dx), (dx * ddy - dy * ddx) / d2
+
+
+def _los(x0, y0, eta):
+    return los_angle(y0 - eta[1], x0 - eta[0])
+
+
+def line(p: TrajectoryParams, t, eta):
+    """Straight line along x at ``speed``, LOS yaw throughout."""
+    x0 = p.speed * t
+    y0 = jnp.zeros_like(x0)
+    return jnp.stack([x0, y0, _los(x0, y0, eta)])
+
+
+def paper(p: TrajectoryParams, t, eta, curve_yaw: str = "tangent"):
+    """Section 4 of the paper: line with LOS yaw, then a sinusoid after ``t_switch``.
+
+    ``curve_yaw`` (R4): ``"tangent"`` uses atan2(dy0/dt, dx0/dt); ``"printed"``
+    uses the paper's formula w K_r cos(w (t - phase_time)) (which is dy0/dt).
+    """
+    on_curve = t > p.t_switch
+    x0 = p.speed * t
+    phase = p.frequency * (t - p.phase_time)
+    y0 = jnp.where(on_curve, p.amplitude * jnp.sin(phase), 0.0)
+    y0_dot = p.amplitude * p.frequency * jnp.cos(phase)
+    if curve_yaw == "tangent":
+        psi_curve = jnp.arctan2(y0_dot, p.speed * jnp.ones_like(t))
+    else:
+        psi_curve = y0_dot
+    psi0 = jnp.where(on_curve, psi_curve, _los(x0, y0, eta))
+    return jnp.stack([x0, y0, psi0])
+
+
+def resolve(kind: str, curve_yaw: str = "tangent", fn: Callable | None = None):
+    """The eta0(params, t, eta) function for a trajectory kind (or a user's ``fn``)."""
+    if fn is not None:
+        return fn
+    if kind == "line":
+        return line
+    if kind == "paper":
+        return lambda p, t, eta: paper(p, t, eta, curve_yaw)
+    raise ValueError(f"unknown trajectory kind {kind!r}; allowed: {KINDS}")
