@@ -117,8 +117,22 @@ SECTIONS: dict[str, type] = {
     "simulation": Simulation, "vessel": Vessel, "initial": Initial, "trajectory": Trajectory,
     "region": Region, "controller": Controller, "actuator": Actuator, "waves": Waves,
 }
-#: Sections owned by other modules (validated there), registered by name.
+#: Sections owned by other modules (validated there), registered by name:
+#: module jaxusv.<name> defines the section class and adds it here on import.
 EXTRA_SECTIONS: dict[str, type] = {}
+_EXTRA_MODULES = {"montecarlo": "jaxusv.montecarlo", "tuning": "jaxusv.tuning"}
+
+
+def _extra_section(name: str):
+    if name not in EXTRA_SECTIONS and name in _EXTRA_MODULES:
+        import importlib
+
+        try:
+            importlib.import_module(_EXTRA_MODULES[name])
+        except ModuleNotFoundError as e:
+            if e.name != _EXTRA_MODULES[name]:
+                raise
+    return EXTRA_SECTIONS.get(name)
 
 
 def _key_name(f: dataclasses.Field) -> str:
@@ -171,6 +185,8 @@ def parse_section(name: str, cls: type, raw: Any):
     """Validate one section's table into its dataclass (no cross-field checks)."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"[{name}]: expected a table, got {raw!r}")
+    if hasattr(cls, "from_table"):  # sections with their own layout (e.g. [montecarlo])
+        return cls.from_table(name, raw)
     hints = typing.get_type_hints(cls)
     fields = {_key_name(f): f for f in dataclasses.fields(cls) if f.name != "overrides"}
     values, overrides = {}, {}
@@ -216,10 +232,10 @@ class Config:
         for name, table in raw.items():
             if name in SECTIONS:
                 sections[name] = parse_section(name, SECTIONS[name], table)
-            elif name in EXTRA_SECTIONS:
+            elif _extra_section(name) is not None:
                 extra[name] = parse_section(name, EXTRA_SECTIONS[name], table)
             else:
-                allowed = ", ".join(list(SECTIONS) + list(EXTRA_SECTIONS))
+                allowed = ", ".join(list(SECTIONS) + list(_EXTRA_MODULES))
                 raise ConfigError(f"[{name}]: unknown section; allowed sections: {allowed}")
         cfg = cls(**sections, extra=extra, raw=copy.deepcopy(dict(raw)))
         cfg.check()
@@ -243,6 +259,9 @@ class Config:
         from .rollout import RK4_STABILITY_BOUND, SAMPLED_STABILITY_BOUND
 
         sim, ctl, reg = self.simulation, self.controller, self.region
+        for sec in self.extra.values():
+            if hasattr(sec, "check"):
+                sec.check(self)
         steps = sim.t_final / sim.dt
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ConfigError(f"simulation.dt: t_final / dt = {steps:.6g} must be a whole number of steps")
@@ -296,6 +315,9 @@ class Config:
                 d["ks"] = list(sec.ks_resolved(self.region))
             out[name] = d
         for name, sec in self.extra.items():
+            if hasattr(sec, "to_dict"):
+                out[name] = sec.to_dict()
+                continue
             out[name] = {(_key_name(f)): (list(getattr(sec, f.name)) if isinstance(getattr(sec, f.name), tuple)
                                           else getattr(sec, f.name))
                          for f in dataclasses.fields(sec) if getattr(sec, f.name) is not None}
