@@ -243,16 +243,7 @@ class Config:
 
     def updated(self, changes: Mapping[str, Any]) -> "Config":
         """A new, re-validated Config with ``{"section.key": value}`` changes applied."""
-        raw = copy.deepcopy(dict(self.raw))
-        for dotted, value in changes.items():
-            section, _, key = dotted.partition(".")
-            if not key:
-                raise ConfigError(f"{dotted}: expected section.key")
-            raw.setdefault(section, {})
-            if not isinstance(raw[section], dict):
-                raise ConfigError(f"[{section}]: expected a table")
-            raw[section][key] = value
-        return Config.from_dict(raw)
+        return Config.from_dict(apply_changes(self.raw, changes))
 
     # -- cross-field feasibility -----------------------------------------------
     def check(self) -> None:
@@ -324,6 +315,20 @@ class Config:
         return out
 
 
+def apply_changes(raw: Mapping[str, Any], changes: Mapping[str, Any]) -> dict:
+    """A deep copy of the raw tables with ``{"section.key": value}`` set."""
+    raw = copy.deepcopy(dict(raw))
+    for dotted, value in (changes or {}).items():
+        section, _, key = dotted.partition(".")
+        if not key:
+            raise ConfigError(f"{dotted}: expected section.key")
+        table = raw.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{section}]: expected a table")
+        table[key] = value
+    return raw
+
+
 def parse_value(text: str) -> Any:
     """A ``--set`` value: TOML syntax (``1.5``, ``[1, 2, 3]``, ``true``, ``"rc"``), else a bare string."""
     try:
@@ -357,5 +362,4 @@ def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optiona
             raise ConfigError(f"{path}: no such config file") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: invalid TOML: {e}") from None
-    cfg = Config.from_dict(raw)
-    return cfg.updated(changes) if changes else cfg
+    return Config.from_dict(apply_changes(raw, changes))

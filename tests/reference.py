@@ -407,8 +407,15 @@ def simulate_solve_ivp(cfg, t_eval, rtol=1e-10, atol=1e-10):
     S = _Setup(cfg)
     zero = np.zeros(3)
     t_eval = np.asarray(t_eval, float)
-    sol = solve_ivp(lambda t, x: closed_loop_rhs(S, t, x, zero)[0], (0.0, float(t_eval[-1])),
-                    S.x0(), method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+
+    def rhs(t, x):
+        xdot = closed_loop_rhs(S, t, x, zero)[0]
+        if not np.all(np.isfinite(xdot)):   # otherwise DOP853 may retry for ever
+            raise FloatingPointError(f"non-finite closed-loop derivative at t = {t}")
+        return xdot
+
+    sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), S.x0(), method="DOP853",
+                    t_eval=t_eval, rtol=rtol, atol=atol)
     if not sol.success:
         raise RuntimeError(sol.message)
     Y = sol.y.T

@@ -1,0 +1,95 @@
+"""``jaxusv montecarlo CONFIG --out DIR`` (or ``--resume DIR``) and ``jaxusv plot DIR``."""
+from __future__ import annotations
+
+from . import commands
+from .config import ConfigError
+from .io import OutputError
+
+
+def _montecarlo_args(p, common) -> None:
+    p.add_argument("config", nargs="?", help="TOML run definition with a [montecarlo] section "
+                   "(optional with --resume: the run directory holds its config)")
+    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config key, e.g. --set montecarlo.seeds=256 (repeatable)")
+    p.add_argument("--out", help="output directory of a new run")
+    p.add_argument("--resume", metavar="DIR", help="finish an interrupted run: compute only its missing chunks")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or table")
+    g = p.add_argument_group("several processes / hosts (jax.distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
+    g.add_argument("--num-processes", type=int, help="number of processes")
+    g.add_argument("--process-id", type=int, help="index of this process (0 merges the results)")
+    g.add_argument("--distributed", action="store_true",
+                   help="auto-detect the cluster (SLURM, Open MPI, ...) with jax.distributed.initialize()")
+
+
+def _row(group) -> str:
+    m = group["metrics"]["rms_tau"]
+    ci = lambda i: f"{m['mean'][i]:.3f} [{m['ci95_low'][i]:.3f}, {m['ci95_high'][i]:.3f}]"
+    lae = group["left_after_entry"]
+    return (f"{group['law']:>4} {group['gain_set']:>3} {group['level']:>3} {group['n_valid']:>7} "
+            f"{group['n_diverged']:>4}  {ci(0)}  {ci(1)}  {ci(2)}  "
+            f"{group['metrics']['in_region_fraction']['mean']:.3f}  {lae['p']:.3f}")
+
+
+def format_summary(summary: dict) -> str:
+    mode = summary["mode"]
+    lines = [f"Monte Carlo: {summary['n_trajectories']} trajectories, {mode['sampling']} dt={mode['dt']:g} s "
+             f"t_final={mode['t_final']:g} s, waves={mode['waves']}, diverged={summary['n_diverged']}",
+             " law gs lvl   valid  div  rms tau_u mean [95% CI]   rms tau_v mean [95% CI]   "
+             "rms tau_r mean [95% CI]   in_reg  P(leave)"]
+    lines += [_row(g) for g in summary["groups"]]
+    t = summary["timing"]
+    if t.get("trajectories_per_s"):
+        lines.append(f"compute {t['chunk_compute_s_total']:.1f} s ({t['trajectories_per_s']:.1f} traj/s, "
+                     f"{t['vehicle_steps_per_s']:.3g} vehicle-steps/s), compile {t.get('compile_s', 0):.1f} s, "
+                     f"wall {t.get('wall_s', 0):.1f} s, peak RSS {t['peak_rss_mib']:.0f} MiB")
+    return "\n".join(lines)
+
+
+@commands.command("montecarlo", "batched Monte Carlo over wave seeds, perturbations and gain sets", _montecarlo_args)
+def cmd_montecarlo(args) -> int:
+    from . import distributed
+    from .config import load_config, parse_assignments
+
+    if bool(args.out) == bool(args.resume):
+        raise ConfigError("montecarlo: give either --out DIR (new run) or --resume DIR")
+    index, count = distributed.initialize(args.coordinator, args.num_processes, args.process_id, args.distributed)
+    from . import montecarlo as mc
+
+    out = args.out or args.resume
+    changes = parse_assignments(args.changes)
+    if args.config is not None:
+        cfg = load_config(args.config, changes)
+    elif args.resume:
+        cfg = mc.config_from_manifest(out)
+        if changes:
+            cfg = cfg.updated(changes)
+    else:
+        raise ConfigError("montecarlo: a CONFIG file is needed for a new run")
+    res = mc.run(cfg, out, resume=bool(args.resume), force=args.force, quiet=args.quiet,
+                 process_index=index, process_count=count)
+    if res is not None and not args.quiet:
+        print(format_summary(res.summary))
+        print(f"-> {out}")
+    return 0
+
+
+def _plot_args(p, common) -> None:
+    p.add_argument("dir", help="a merged Monte Carlo run directory")
+    p.add_argument("--out", help="where to write the PNG files (default: DIR/plots)")
+    p.add_argument("--quiet", action="store_true", help="do not list the files written")
+
+
+@commands.command("plot", "PNG violins of a Monte Carlo run: RMS inputs per law, in-region and boundary fractions",
+                  _plot_args)
+def cmd_plot(args) -> int:
+    from . import mc_plots
+
+    files = mc_plots.plot_dir(args.dir, args.out)
+    if not args.quiet:
+        print("\n".join(str(f) for f in files))
+    return 0
+
+
+__all__ = ["cmd_montecarlo", "cmd_plot", "format_summary", "ConfigError", "OutputError"]

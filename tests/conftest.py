@@ -1,0 +1,26 @@
+"""Shared fixtures.  JIT compilation dominates small tests: tests reuse a few
+Settings so ``jaxusv.simulate.run_one``'s cache serves them (Settings hash by value)."""
+import os
+import sys
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+sys.path.insert(0, os.path.dirname(__file__))  # tests/reference.py
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import pytest  # noqa: E402
+
+import jaxusv  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SWEEPS = os.path.join(ROOT, "sweeps")
+
+#: A short horizon most physics tests share (one compilation per law/mode).
+SHORT = {"simulation.t_final": 2.0, "simulation.record_every": 10}
+
+
+@pytest.fixture(scope="session")
+def paper_waves_path():
+    return os.path.join(SWEEPS, "paper_waves.toml")
