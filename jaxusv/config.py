@@ -71,7 +71,7 @@ class Trajectory:
 @dataclass(frozen=True)
 class Region:
     radius: float = _opt(2.0, positive=True)
-    yaw_bound: float = _opt(PI / 36, positive=True)
+    yaw_bound: float = _opt(0.08726646, positive=True)  # pi/36 as printed in SPEC §9
     scaling: tuple = _vec(3, (1.0, 1.0, 1.0), positive=True)
 
     def bounds(self):

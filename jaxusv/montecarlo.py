@@ -412,6 +412,9 @@ def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None) -> Plan:
         if gs.law is not None and gs.law not in laws:
             laws.append(gs.law)
     L, P, S = len(mc.spread), mc.perturbations, mc.seeds
+    if mc.nominal_first and P == 1 and spreads.any():
+        raise ConfigError("montecarlo.nominal_first: with perturbations = 1 every trajectory would be nominal; "
+                          "use perturbations >= 2, or a spread level 0 for the nominal vessel")
     chunk = -(-mc.chunk_size // mc.lane) * mc.lane
     plans = []
     for law in laws:
@@ -460,12 +463,12 @@ def _unit(key, n, distribution):
 def trajectory_inputs(tab: Tables, i, shape, seed, distribution, per_seed, nominal_first):
     """(vessel, gains, initial, seed index) of global index ``i`` (traced int)."""
     g, l, p, s = jnp.unravel_index(i, shape)
-    gains = jax.tree_util.tree_map(lambda a: a[g], tab.gains)
+    gains = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[g], tab.gains)
     k = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), PERTURBATION_STREAM), p)
     if per_seed:
         k = jax.random.fold_in(k, s)
     k_vessel, k_eta = jax.random.split(k)
-    factor = 1.0 + tab.spreads[l] * _unit(k_vessel, len(vs.COEFFICIENTS), distribution)
+    factor = 1.0 + jnp.asarray(tab.spreads)[l] * _unit(k_vessel, len(vs.COEFFICIENTS), distribution)
     d_eta = tab.initial_spread * _unit(k_eta, 3, distribution)
     if nominal_first:
         factor = jnp.where(p == 0, 1.0, factor)
@@ -769,7 +772,7 @@ def run(config, out, *, resume: bool = False, force: bool = False, quiet: bool =
     plan = make_plan(cfg)
     if process_index == 0:
         prepare(out, plan, resume=resume, force=force)
-    distributed.barrier("jaxusv-montecarlo-prepared", timeout_s)
+    distributed.barrier("jaxusv-montecarlo-prepared", min(timeout_s, 600.0))
     if process_index != 0:
         prepare(out, plan, resume=True)  # checks the manifest process 0 wrote
     mine = distributed.share(plan.jobs(), process_index, process_count)

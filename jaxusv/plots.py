@@ -396,6 +396,38 @@ def relative_position(runs, boxes: Optional[Mapping] = None, t_from: float = 0.0
     return fig
 
 
+THETA_LABELS = ("Y_|r|v", "Y_r", "Y_|v|r", "Y_|r|r", "N_|r|v", "N_r", "N_|v|r", "N_|r|r")
+
+
+def estimates(runs, theta_true=None, title: Optional[str] = None) -> Figure:
+    """The adaptive estimates theta_hat(t) (8 panels, symmetric-log scale) with the true values dashed.
+    Runs need a recorded ``theta_hat`` series."""
+    rs = {}
+    for label, run in (runs.items() if isinstance(runs, Mapping) and "t" not in runs else [(None, runs)]):
+        rec = getattr(run, "record", run)
+        th = np.asarray(rec["theta_hat"], float)
+        t = np.asarray(rec["t"], float)
+        th, t = (th[0], t[0]) if th.ndim == 3 else (th, t)
+        law = getattr(getattr(run, "config", None), "controller", None)
+        rs[label or (law.law.upper() if law else "run")] = (t, th)
+    fig = Figure(figsize=(11, 8), layout="constrained")
+    axes = fig.subplots(4, 2, sharex=True).T.ravel()
+    for j, ax in enumerate(axes):
+        for i, (label, (t, th)) in enumerate(rs.items()):
+            ax.plot(t, th[:, j], label=label, **_style(label, i))
+        if theta_true is not None:
+            ax.axhline(float(np.asarray(theta_true)[j]), color="k", ls=":", lw=1.0, label="true value")
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylabel(f"θ̂ {THETA_LABELS[j]}")
+        ax.grid(True, alpha=0.3)
+        if j == 0:
+            ax.legend(fontsize=8)
+    for ax in (axes[3], axes[7]):
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title or "Adaptive parameter estimates θ̂ (symmetric log scale, linear within ±1)")
+    return fig
+
+
 def save(fig: Figure, path, dpi: int = 110) -> None:
     """Write ``fig`` as PNG (Agg) and release it."""
     fig.savefig(path, dpi=dpi)

@@ -44,6 +44,7 @@ from .convergence import study
 from .scenario import params as scenario_params
 from .scenario import settings as scenario_settings
 from .simulate import Result, simulate
+from .vessel import theta_true
 
 LAWS = ("rc", "nttc")
 #: Table 2 of the paper: RMS of [tau_u N, tau_v N, tau_r N m] (waves, 200 s, straight line).
@@ -411,3 +412,599 @@ def table2_md(t2: dict, cfg: Config) -> str:
                      f"{_pm(d['mc_boundary_fraction'])} | " + " | ".join(_pm(d["mc_tv"], i, 1) for i in range(3)) + " |")
     L += ["", f"Monte Carlo engine: {', '.join(sorted({e['engine'] for e in t2['modes'].values()}))}.", ""]
     return "\n".join(L)
+
+
+# -----------------------------------------------------------------------------
+# Sensitivity
+# -----------------------------------------------------------------------------
+
+def sensitivity(calm: dict, sens: dict) -> dict:
+    """{'waves': {mode: {law: {alt: stats}}}, 'calm': {law: {alt: ...}}}."""
+    waves = {}
+    for (law, mode), per_alt in sens.items():
+        for key, m in per_alt.items():
+            ok = _valid(m)
+            waves.setdefault(mode, {}).setdefault(law, {})[key] = {
+                "rms_tau": mean_ci(m["rms_tau"][ok]), "tv": mean_ci(m["tau_total_variation"][ok]),
+                "in_region_fraction": mean_ci(m["in_region_fraction"][ok]),
+                "boundary_fraction": mean_ci(m["boundary_fraction"][ok]),
+                "final_abs_delta_eta": mean_ci(np.abs(m["final_delta_eta"][ok])),
+                "final_distance": mean_ci(np.hypot(m["final_delta_eta"][ok, 0], m["final_delta_eta"][ok, 1])),
+                "n": int(ok.sum()), "n_diverged": int((~ok).sum())}
+    calm_out = {}
+    for law, c in calm.items():
+        res = c["result"]
+        calm_out[law] = {"baseline": {"metrics": _metrics0(res), "segments": _segments(plots.series(res), "calm")},
+                         **c["alternatives"]}
+    return {"waves": waves, "calm": calm_out}
+
+
+def _delta(v, b, digits=3) -> str:
+    if not (np.isfinite(v) and np.isfinite(b)):
+        return _f(v, digits)
+    d = v - b
+    return f"{v:.{digits}f}" if abs(d) < 0.5 * 10**-digits else f"{v:.{digits}f} ({d:+.{digits}f})"
+
+
+def sensitivity_md(sj: dict, size: Size, cfg_w: Config) -> str:
+    alts = {a.key: a for a in alternatives(cfg_w)}
+    L = ["# Sensitivity to the paper's gaps", "",
+         "Each row changes one unstated or inconsistent choice of the paper (SPEC R-choices) and reruns the "
+         "scenario; (±x) is the change from the baseline row. A blank law column means the change cannot act on "
+         "that law (K_s and σ enter only NTTC's switching term; RC rows would equal the baseline).", ""]
+    if size.name != "full":
+        L += ["**Quick run: short horizons, few seeds.**", ""]
+    for mode, laws in sj["waves"].items():
+        n = next(iter(laws["rc"].values()))["n"]
+        L += [f"## Table 2 values under waves: {MODE_LABEL[mode]} (mean over {n} wave seeds)", "",
+              "| R | alternative | RC RMS τu | RC RMS τv | RC RMS τr | NTTC RMS τu | NTTC RMS τv | NTTC RMS τr "
+              "| RC in-region | NTTC in-region | NTTC boundary | NTTC final \\|δx\\|, \\|δy\\| [m], \\|δψ\\| [deg] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        base = {law: laws[law]["baseline"] for law in LAWS}
+        for key, alt in alts.items():
+            if "waves" not in alt.scenarios:
+                continue
+            cells = []
+            for law in LAWS:
+                r = laws[law].get(key)
+                cells += ([_delta(r["rms_tau"]["mean"][i], base[law]["rms_tau"]["mean"][i]) for i in range(3)]
+                          if r else ["", "", ""])
+            rc, nt = laws["rc"].get(key), laws["nttc"].get(key)
+            cells.append(_delta(rc["in_region_fraction"]["mean"], base["rc"]["in_region_fraction"]["mean"]) if rc else "")
+            cells.append(_delta(nt["in_region_fraction"]["mean"], base["nttc"]["in_region_fraction"]["mean"]))
+            cells.append(_f(nt["boundary_fraction"]["mean"]))
+            fd = nt["final_abs_delta_eta"]["mean"]
+            cells.append(f"{fd[0]:.2f}, {fd[1]:.2f}, {math.degrees(fd[2]):.2f}")
+            L.append(f"| {alt.rchoice} | {alt.label} | " + " | ".join(cells) + " |")
+        L.append("")
+    L += ["## Calm scenario (SPEC §3, single run, no waves): where R3 and R4 act", "",
+          "R3 and R4 only change the curved part (t > 200 s). Segment columns use the recorded samples: "
+          f"line = t in {list(SEGMENTS['calm_line'])} s, curve = t ≥ {SEGMENTS['calm_curve'][0]:g} s; "
+          "'in' = fraction inside the region, 'bnd' = fraction of inside samples in the boundary band "
+          "(|δp| ≥ 0.95 R_p or |δψ| ≥ 0.95 R_yaw).", "",
+          "| R | alternative | law | RMS τu | RMS τv | RMS τr | whole-run in-region | line in / bnd | curve in / bnd "
+          "| curve exits |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for key, alt in alts.items():
+        if "calm" not in alt.scenarios:
+            continue
+        for law in LAWS:
+            r = sj["calm"][law].get(key)
+            if r is None:
+                continue
+            b = sj["calm"][law]["baseline"]
+            m, mb = r["metrics"], b["metrics"]
+            seg = r["segments"]
+            ln, cv = seg.get("calm_line", {}), seg.get("calm_curve", {})
+            L.append(f"| {alt.rchoice} | {alt.label} | {law.upper()} | "
+                     + " | ".join(_delta(m["rms_tau"][i], mb["rms_tau"][i]) for i in range(3)) + " | "
+                     + _delta(m["in_region_fraction"], mb["in_region_fraction"]) + " | "
+                     + f"{_f(ln.get('inside'), 2)} / {_f(ln.get('boundary'), 2)} | "
+                     + f"{_f(cv.get('inside'), 2)} / {_f(cv.get('boundary'), 2)} | {cv.get('exits', 'n/a')} |")
+    L += ["", "## Which gap matters", ""] + [f"- {s}" for s in _which_matters(sj, alts)] + [""]
+    return "\n".join(L)
+
+
+def _which_matters(sj: dict, alts: dict) -> list:
+    lines = []
+    mode = "sampled" if "sampled" in sj["waves"] else next(iter(sj["waves"]))
+    for key, alt in alts.items():
+        if key == "baseline":
+            continue
+        parts = []
+        if "waves" in alt.scenarios:
+            for law in alt.laws:
+                r, b = sj["waves"][mode][law][key], sj["waves"][mode][law]["baseline"]
+                rel = max(abs(r["rms_tau"]["mean"][i] / b["rms_tau"]["mean"][i] - 1) for i in range(3))
+                din = r["in_region_fraction"]["mean"] - b["in_region_fraction"]["mean"]
+                parts.append(f"{law.upper()} Table 2 RMS moves ≤ {100 * rel:.1f} %, in-region fraction {din:+.2f}")
+        if "calm" in alt.scenarios:
+            for law in alt.laws:
+                r, b = sj["calm"][law].get(key), sj["calm"][law]["baseline"]
+                if r is None:
+                    continue
+                rel = max(abs(r["metrics"]["rms_tau"][i] / b["metrics"]["rms_tau"][i] - 1) for i in range(3))
+                din = r["metrics"]["in_region_fraction"] - b["metrics"]["in_region_fraction"]
+                parts.append(f"calm {law.upper()} RMS moves ≤ {100 * rel:.1f} %, in-region fraction {din:+.2f}")
+        lines.append(f"{alt.rchoice} ({alt.label}): " + "; ".join(parts) + (f" [{mode} mode for waves]" if "waves" in alt.scenarios else ""))
+    return lines
+
+
+# -----------------------------------------------------------------------------
+# Claims (SPEC §8)
+# -----------------------------------------------------------------------------
+
+def _seg_line(label: str, seg: dict) -> str:
+    if not seg or "inside" not in seg:
+        return f"{label}: no samples in this window (run too short)"
+    md = seg["mean_abs_delta"]
+    return (f"{label} (t {seg['t0']:g}-{seg['t1']:g} s): inside {seg['inside']:.2f}, boundary band {_f(seg['boundary'], 2)} "
+            f"of inside samples (position {_f(seg['position_boundary'], 2)}, yaw {_f(seg['yaw_boundary'], 2)}), "
+            f"mean |δp|/R_p = {seg['mean_dp_over_R']:.2f}, mean |δψ|/R_yaw = {seg['mean_abs_dpsi_over_Ryaw']:.2f}, "
+            f"mean |δx|, |δy| = {md[0]:.2f}, {md[1]:.2f} m, exits = {seg['exits']}")
+
+
+def _verdict(ok: Optional[bool], partly: bool = False) -> str:
+    if ok is None:
+        return "not measurable in this run"
+    return "holds" if ok else ("partly" if partly else "does not hold")
+
+
+def build_claims(calm: dict, waves: dict, t2: dict, sj: dict) -> list:
+    cs = {law: plots.series(calm[law]["result"]) for law in LAWS}
+    ws = {law: plots.series(waves[law]["result"]) for law in LAWS}
+    cseg = {law: _segments(cs[law], "calm") for law in LAWS}
+    wseg = {law: _segments(ws[law], "waves")["waves"] for law in LAWS}
+    mc = {mode: t2["modes"][mode]["laws"] for mode in MODES}
+    claims = []
+
+    def add(cid, claim, figs, evidence, verdict, note=""):
+        claims.append({"id": cid, "claim": claim, "figures": figs, "evidence": evidence, "verdict": verdict,
+                       "note": note})
+
+    def mc_region(law):
+        return [f"waves MC, {MODE_LABEL[m]}: in-region fraction {_pm(mc[m][law]['mc_in_region_fraction'])}, "
+                f"boundary fraction {_pm(mc[m][law]['mc_boundary_fraction'])}" for m in MODES]
+
+    # C1: RC converges onto the boundary.
+    rc_b = [cseg["rc"]["calm_line"].get("boundary"), wseg["rc"].get("boundary"),
+            mc["continuous"]["rc"]["mc_boundary_fraction"]["mean"]]
+    ok = None if any(v is None or not np.isfinite(v) for v in rc_b) else all(v > 0.5 for v in rc_b)
+    add("C1", "RC: the ship converges onto the boundary of the moving region (not into it).",
+        "4, 8, 9, 13, 14",
+        [_seg_line("calm line, RC", cseg["rc"]["calm_line"]), _seg_line("calm curve, RC", cseg["rc"]["calm_curve"]),
+         _seg_line("waves seed 0, RC", wseg["rc"])] + mc_region("rc"),
+        _verdict(ok),
+        "Inside the region RC has no position feedback (Ξ_e = 0): the ship keeps the offset with which it entered, "
+        "which is the boundary, and any steady residual force drifts it back onto the boundary.")
+
+    # C2: NTTC converges into the region rather than onto the boundary.
+    nt = [cseg["nttc"]["calm_line"], wseg["nttc"]]
+    vals = [(s.get("inside"), s.get("boundary")) for s in nt] + \
+           [(mc[m]["nttc"]["mc_in_region_fraction"]["mean"], mc[m]["nttc"]["mc_boundary_fraction"]["mean"]) for m in MODES]
+    measurable = all(v[0] is not None for v in vals)
+    ok = None if not measurable else all(i > 0.9 and (b is None or not np.isfinite(b) or b < 0.5) for i, b in vals)
+    add("C2", "NTTC: the ship's position and yaw converge *into* the region rather than onto its boundary.",
+        "5, 6, 8, 9, 16, 17",
+        [_seg_line("calm line, NTTC", cseg["nttc"]["calm_line"]), _seg_line("calm curve, NTTC", cseg["nttc"]["calm_curve"]),
+         _seg_line("waves seed 0, NTTC", wseg["nttc"])] + mc_region("nttc"),
+        _verdict(ok),
+        "See M1: with K_s at its R7 lower bound the switching term pushes every component to "
+        "|δη_i| = ln(1+ω_i)/K_si = R_i − σ_i (0.95 R_p, 0.98 R_yaw: inside the boundary band), and the position "
+        "pair (1.9, 1.9) m lies outside the 2 m circle, so the region potential holds the ship just outside it.")
+
+    # C3: yaw: NTTC inside the band, RC on the bounds; RC leaves the band around 300-400 s.
+    def yaw_line(law, seg, label):
+        if "yaw_inside" not in seg:
+            return f"{label}: no samples"
+        return (f"{label}: |δψ| ≤ R_yaw in {seg['yaw_inside']:.2f} of samples, of which {_f(seg['yaw_boundary'], 2)} "
+                f"in [0.95, 1] R_yaw; mean |δψ|/R_yaw = {seg['mean_abs_dpsi_over_Ryaw']:.2f}")
+    w34 = segment_stats(cs["rc"], 300.0, 400.0)
+    ev = [yaw_line(law, cseg[law][k], f"calm {k.split('_')[1]}, {law.upper()}") for law in LAWS for k in ("calm_line", "calm_curve")]
+    ev += [yaw_line(law, wseg[law], f"waves seed 0, {law.upper()}") for law in LAWS]
+    ev.append(f"RC calm 300-400 s: yaw outside the band in "
+              f"{_f(1 - w34['yaw_inside'], 3) if 'yaw_inside' in w34 else 'n/a'} of samples")
+    ny = [cseg["nttc"]["calm_line"].get("yaw_boundary"), wseg["nttc"].get("yaw_boundary")]
+    ok = None if any(v is None for v in ny) else all(v < 0.5 for v in ny)
+    add("C3", "Yaw: NTTC's yaw error converges into [−5°, 5°]; RC's converges to the bounds and even leaves "
+        "them at times (e.g. 300-400 s).", "6, 9", ev, _verdict(ok),
+        "Both laws end on a yaw bound on the straight line: LOS guidance points the bow at the centre while the "
+        "ship sits off-centre, so it crabs, and the residual yaw moment (imperfect feed-forward, θ̂ far from θ, "
+        "see M3) can only be balanced by the yaw potential, i.e. at the bound.")
+
+    # C4: x errors within [-2, 2].
+    mx = {law: cseg[law]["calm_line"].get("max_abs_delta", [math.nan])[0] for law in LAWS}
+    mxc = {law: cseg[law]["calm_curve"].get("max_abs_delta", [math.nan])[0] for law in LAWS}
+    ok = all(np.isfinite(mx[l]) and mx[l] <= 2.0 for l in LAWS)
+    add("C4", "Both laws keep the x error within [−2, 2] m once converged.", "7",
+        [f"max |δx| on the calm line part: RC {mx['rc']:.2f} m, NTTC {mx['nttc']:.2f} m",
+         f"max |δx| on the calm curve part: RC {mxc['rc']:.2f} m, NTTC {mxc['nttc']:.2f} m "
+         "(the ship leaves the region briefly near every crest of the sinusoid)"],
+        _verdict(ok and all(not np.isfinite(mxc[l]) or mxc[l] <= 2.0 for l in LAWS), partly=ok))
+
+    # C5: RC velocities overshoot at 200, 600, 1400 s; NTTC smoother.
+    ev = []
+    for law in LAWS:
+        s = cs[law]
+        peaks = []
+        for tc in (200.0, 600.0, 1400.0):
+            m = (s.t >= tc - 20) & (s.t <= tc + 80)
+            peaks.append(f"{tc:g} s: max|v| {np.abs(s.nu[m, 1]).max():.2f} m/s, max|r| "
+                         f"{math.degrees(np.abs(s.nu[m, 2]).max()):.1f} deg/s" if m.any() else f"{tc:g} s: n/a")
+        tv = cseg[law]["calm_curve"].get("nu_total_variation")
+        ev.append(f"{law.upper()}: " + "; ".join(peaks)
+                  + (f"; total variation of (u, v, r) on the curve {_vec(tv, '{:.3g}')} per s" if tv else ""))
+    tvr, tvn = (cseg[l]["calm_curve"].get("nu_total_variation") for l in LAWS)
+    ok = None if not (tvr and tvn) else all(a < b for a, b in zip(tvn, tvr))
+    add("C5", "Velocities: RC overshoots at t = 200, 600 and 1400 s; NTTC's velocities are smoother.", "10", ev,
+        _verdict(ok), "The velocity transients of both laws come at the crests of the sinusoid (t ≈ 540, 855, 1170, "
+        "1480, 1800 s), where the ship touches the outer boundary and the saturated inputs switch.")
+
+    # C6: calm inputs smoother under NTTC.
+    tv = {law: np.asarray(calm[law]["result"].metrics["tau_total_variation"][0]) for law in LAWS}
+    ok = bool(np.all(tv["nttc"] < tv["rc"]))
+    add("C6", "Calm: NTTC's inputs chatter less (change less often) than RC's.", "11, 12",
+        [f"total variation per second (continuous, dt 5 ms, whole run): RC {_vec(tv['rc'], '{:.1f}')}, "
+         f"NTTC {_vec(tv['nttc'], '{:.1f}')}",
+         f"RMS: RC {_vec(calm['rc']['result'].metrics['rms_tau'][0], '{:.2f}')}, "
+         f"NTTC {_vec(calm['nttc']['result'].metrics['rms_tau'][0], '{:.2f}')}"], _verdict(ok))
+
+    # C7: waves, RC moves in and out frequently.
+    ex = {law: wseg[law].get("exits") for law in LAWS}
+    add("C7", "Waves: RC's ship moves in and out of the region frequently (chattering inputs); NTTC's does not.",
+        "13, 14, 15",
+        [f"exits from the region after 50 s (seed 0, samples every {ws['rc'].t[1] - ws['rc'].t[0]:g} s): "
+         f"RC {ex['rc']}, NTTC {ex['nttc']}",
+         _seg_line("waves seed 0, RC", wseg["rc"]), _seg_line("waves seed 0, NTTC", wseg["nttc"])],
+        _verdict(None if None in ex.values() else (ex["rc"] > ex["nttc"] and wseg["nttc"].get("inside", 0) > 0.9),
+                 partly=bool(ex["rc"] and ex["nttc"] is not None and ex["rc"] > ex["nttc"])),
+        "At q = 1 (R11) the wave force has a standard deviation of only 0.14 N, so under both laws the paths look "
+        "almost straight; the R11 rows of sensitivity.md show stronger seas.")
+
+    # C8 / C9: waves, NTTC smoother and lower RMS (Table 2).
+    for cid, q, claim, figs in (("C8", "tau_total_variation", "Waves: NTTC's inputs are smoother (lower total variation) than RC's.", "15, 18"),
+                                ("C9", "rms_tau", "Table 2: the RMS of all three NTTC inputs is lower than RC's under waves.", "Table 2")):
+        ev, oks = [], []
+        for mode in MODES:
+            p = t2["modes"][mode]["paired_nttc_minus_rc"]
+            lower = [h < 0 for h in p[q]["high"]]
+            higher = [lo > 0 for lo in p[q]["low"]]
+            oks.append(all(lower))
+            ev.append(f"{MODE_LABEL[mode]}: NTTC − RC = " + ", ".join(_pm(p[q], i) for i in range(3))
+                      + f" (paired over {p['n']} seeds); significantly lower in {sum(lower)}/3, higher in {sum(higher)}/3")
+        add(cid, claim, figs, ev, _verdict(all(oks), partly=any(oks)))
+
+    # C10: Table 2 magnitudes.
+    ev = []
+    for mode in MODES:
+        for law in LAWS:
+            m = mc[mode][law]["mc_rms_tau"]["mean"]
+            ev.append(f"{MODE_LABEL[mode]}, {law.upper()}: measured/paper = "
+                      + ", ".join(f"{a / b:.2f}" for a, b in zip(m, PAPER_TABLE2[law])))
+    within = [abs(a / b - 1) <= 0.2 for mode in MODES for law in LAWS
+              for a, b in zip(mc[mode][law]["mc_rms_tau"]["mean"], PAPER_TABLE2[law])]
+    add("C10", "Table 2 magnitudes: RC 6.41 / 3.71 / 1.26, NTTC 4.65 / 3.45 / 1.14 (N, N, N m).", "Table 2", ev,
+        _verdict(all(within), partly=any(within)),
+        "Within 20 % counts as matching. The RMS is dominated by the saturated approach from 14 m away in the first "
+        "~20 s, so it depends on dt in continuous mode (R13) and on anything that shapes the transient.")
+    return claims
+
+
+def mechanisms(calm: dict, waves: dict, sj: dict, cfg_w: Config) -> list:
+    """Explanations with the numbers behind them (M1-M4)."""
+    out = []
+    ctl, reg = cfg_w.controller, cfg_w.region
+    mode = "continuous"
+    nt = sj["waves"][mode]["nttc"]
+    rows = []
+    for key in ("baseline", "R7_ks2x", "R7_ks_spec", "R8_sigma3_005R", "R8_sigma3_05R"):
+        if key not in nt:
+            continue
+        alt = next(a for a in alternatives(cfg_w) if a.key == key)
+        c = cfg_w.updated(alt.changes) if alt.changes else cfg_w
+        ks = np.asarray(c.controller.ks_resolved(c.region))
+        pred = np.log1p(np.asarray(c.controller.omega)) / ks
+        meas = nt[key]["final_abs_delta_eta"]["mean"]
+        rows.append(f"{alt.label}: K_s = {_vec(ks)}; predicted |δx|, |δy|, |δψ| = {pred[0]:.3f} m, {pred[1]:.3f} m, "
+                    f"{math.degrees(pred[2]):.2f}° (corner distance {np.hypot(pred[0], pred[1]):.2f} m vs R_p = "
+                    f"{reg.radius:g} m); measured mean |final δ| = {meas[0]:.3f} m, {meas[1]:.3f} m, "
+                    f"{math.degrees(meas[2]):.2f}°, final |δp| = {_pm(nt[key]['final_distance'])} m, "
+                    f"in-region fraction {_pm(nt[key]['in_region_fraction'])}")
+    out.append({"id": "M1", "title": "NTTC's switching term has its equilibrium at |δη_i| = ln(1+ω_i)/K_si, per component",
+                "text": ("Eq. 15 adds −Jᵀ(exp(|K_s δη|) − 1 − ω) sgn(δη). For |δη_i| < ln(1+ω_i)/K_si the bracket is "
+                         "negative, so the term pushes component i *away* from the centre; beyond it, towards it. "
+                         "Inside the region nothing else acts on the position (Ξ_e = 0), so each component settles at "
+                         "ln(1+ω_i)/K_si. With K_s at the R7 bound that is R_i − σ_i = 1.9 m, 1.9 m and 4.9°: the paper's "
+                         "Eq. 27 treats the region as the box [−R, R]³, but the position region is a circle, and the "
+                         "box corner (1.9, 1.9) lies 2.69 m from the centre, outside the 2 m circle, so the ship rests "
+                         "where the outward switching force balances the region potential, a few mm outside the "
+                         "circle (in-region fraction ≈ 0). The yaw equilibrium, 0.98 R_yaw, is itself inside the 0.95 "
+                         "boundary band. A K_s large enough that sqrt(2)·ln(1+ω)/K_s < 0.95 R_p (e.g. 2 × bound) puts "
+                         "the ship inside, at the predicted box corner."),
+                "evidence": rows})
+    th = {}
+    for law in LAWS:
+        res = calm[law]["result"]
+        t, theta = res.record["t"][0], res.record["theta_hat"][0]
+        k10 = int(np.argmin(np.abs(t - 10.0)))
+        th[law] = (theta[k10], theta[-1], t[-1])
+    true = np.asarray(theta_true(cfg_w.vessel.params()))
+    out.append({"id": "M2", "title": "Adaptive estimates drift far from the true parameters",
+                "text": ("While the ship is far outside the region, Ξ_e grows like f·δ (quartic potential), so "
+                         "ν_re = −ε Jᵀ Ξ_e is of order 1e4-1e5 m/s at t = 0 (14 m away) and 1e7 m/s after the 93 m "
+                         "jump of the calm trajectory at t = 200 s (R3). The saturated input cannot follow, r_e stays "
+                         "huge, and the update law θ̂' = −Γ Φᵀ r_e integrates it: θ̂ leaves the true values within "
+                         "seconds and never returns (no projection). After the jump, Y_|r|v's estimate is about −1e7, "
+                         "which turns the sway feed-forward Φθ̂ into a relay: τ_v switches between ±15 N whenever "
+                         "r v_re ≠ 0, even deep inside the region (Figures 11-12)."),
+                "evidence": [f"true θ = {_vec(true)}"] + [
+                    f"{law.upper()} calm: θ̂(10 s) = {_vec(a)}; θ̂({tf:g} s) = {_vec(b)}" for law, (a, b, tf) in th.items()]})
+    out.append({"id": "M3", "title": "Yaw rests on a bound on the straight line",
+                "text": ("Inside the yaw band RC has no yaw feedback and NTTC's switching term pushes outwards; "
+                         "LOS guidance makes the off-centre ship crab, and the remaining yaw-moment mismatch drives "
+                         "δψ to the bound where the yaw potential (k_p3 = 400) balances it: |δψ| ends within a "
+                         "fraction of a per cent of R_yaw (slightly outside for NTTC, because its switching term "
+                         "adds an outward push)."),
+                "evidence": [f"waves seed 0 final δψ: RC {math.degrees(waves['rc']['result'].metrics['final_delta_eta'][0][2]):.3f}°, "
+                             f"NTTC {math.degrees(waves['nttc']['result'].metrics['final_delta_eta'][0][2]):.3f}° "
+                             f"(R_yaw = {math.degrees(reg.yaw_bound):.3f}°)"]})
+    out.append({"id": "M4", "title": "The printed trajectory jumps at t = 200 s (R3)",
+                "text": ("y0 = K_r sin(w(t − 80)) jumps from 0 to 93 m at t = 200 s, so both laws leave the region "
+                         "for ~70 s in the calm scenario (Figures 4-9). With phase_time = 200 (sensitivity.md, R3) "
+                         "y0 is continuous, but ψ0 still jumps from the LOS angle to the tangent angle (68°)."),
+                "evidence": [f"calm whole-run in-region fraction: RC {calm['rc']['result'].metrics['in_region_fraction'][0]:.3f}, "
+                             f"NTTC {calm['nttc']['result'].metrics['in_region_fraction'][0]:.3f}"]})
+    return out
+
+
+def claims_md(claims: list, mech: list, size: Size) -> str:
+    L = ["# The paper's claims, measured", "",
+         "Each claim of Section 4 (SPEC §8) with the evidence this reproduction measures and a verdict. Calm = SPEC §3 "
+         "(2000 s, line then sinusoid, no waves), single run; waves = SPEC §6 (200 s line), seed 0 and the Monte Carlo "
+         "of table2.md. Boundary band: |δp| ∈ [0.95, 1] R_p or |δψ| ∈ [0.95, 1] R_yaw among in-region samples.", ""]
+    if size.name != "full":
+        L += ["**Quick run: short horizons and few seeds; verdicts may differ from the full run.**", ""]
+    L += ["| claim | paper figures | verdict |", "|---|---|---|"]
+    L += [f"| {c['id']}: {c['claim']} | {c['figures']} | **{c['verdict']}** |" for c in claims]
+    L.append("")
+    for c in claims:
+        L += [f"## {c['id']}: {c['claim']}", "", f"Paper: Figures {c['figures']}. Verdict: **{c['verdict']}**.", ""]
+        L += [f"- {e}" for e in c["evidence"]]
+        if c["note"]:
+            L += ["", c["note"]]
+        L.append("")
+    L += ["# Why", ""]
+    for m in mech:
+        L += [f"## {m['id']}: {m['title']}", "", m["text"], ""] + [f"- {e}" for e in m["evidence"]] + [""]
+    return "\n".join(L)
+
+
+# -----------------------------------------------------------------------------
+# Figures
+# -----------------------------------------------------------------------------
+
+#: file name -> one-line description (also written to DIR/README.md).
+FIGURES = {
+    "fig04_calm_rc_trajectory.png": "Figure 4: RC, calm: whole path with the region's boundary lines and centre path, "
+                                    "zooms x = -10..40, 790..805, 225..298 m with region circles and ship positions.",
+    "fig05_calm_nttc_trajectory.png": "Figure 5: the same for NTTC.",
+    "fig06_calm_yaw.png": "Figure 6: yaw ψ against the desired-yaw band ψ0 ± 5°, RC (top) and NTTC (bottom).",
+    "fig07_calm_error_x.png": "Figure 7: x error δx, RC and NTTC, with ±R_p.",
+    "fig08_calm_error_y.png": "Figure 8: y error δy, RC and NTTC, with ±R_p.",
+    "fig09_calm_error_yaw.png": "Figure 9: yaw error δψ, RC and NTTC, with ±R_yaw and the 0.95 boundary band.",
+    "fig10_calm_velocities.png": "Figure 10: u, v, r of RC and NTTC.",
+    "fig11_calm_rc_inputs.png": "Figure 11: τu, τv, τr of RC (calm) with the saturation limits.",
+    "fig12_calm_nttc_inputs.png": "Figure 12: the same for NTTC.",
+    "fig13_waves_rc_trajectory.png": "Figure 13: RC under waves: path, region circle and ship at t = 0, 10, 20, 80, 120, 200 s.",
+    "fig14_waves_rc_errors.png": "Figure 14: RC under waves: δx, δy, |δp| and δψ with their bounds.",
+    "fig15_waves_rc_inputs.png": "Figure 15: RC under waves: inputs.",
+    "fig16_waves_nttc_trajectory.png": "Figure 16: NTTC under waves: path, circle and ship snapshots.",
+    "fig17_waves_nttc_errors.png": "Figure 17: NTTC under waves: pose errors.",
+    "fig18_waves_nttc_inputs.png": "Figure 18: NTTC under waves: inputs.",
+    "extra_waves_relative_position.png": "Extra: δy against δx under waves (t ≥ 30 s) for RC, NTTC and NTTC with "
+                                         "2 × K_s, with the circle and NTTC's switching boxes ln(1+ω)/K_s (claims M1).",
+    "extra_waves_yaw_error.png": "Extra: yaw error δψ under waves, RC and NTTC (both rest on −R_yaw; claims M3).",
+    "extra_calm_estimates.png": "Extra: the adaptive estimates θ̂(t) in the calm scenario against the true values (claims M2).",
+}
+GALLERY = ("fig05_calm_nttc_trajectory.png", "fig09_calm_error_yaw.png", "fig17_waves_nttc_errors.png",
+           "extra_waves_relative_position.png")
+
+
+def _input_note(res: Result) -> str:
+    c = res.config
+    rec = c.simulation.record_every * c.simulation.dt
+    return (f"{c.controller.sampling} law, RK4 dt = {c.simulation.dt * 1e3:g} ms; plotted every {rec:g} s "
+            f"(step-level switching shows in the total variation, table2.md)")
+
+
+def make_figures(calm: dict, waves: dict, out: Path, dpi: int = 110, only=None) -> list:
+    cr, cn = calm["rc"]["result"], calm["nttc"]["result"]
+    wr, wn = waves["rc"]["result"], waves["nttc"]["result"]
+    both_c = {"RC": cr, "NTTC": cn}
+    figs = {
+        "fig04_calm_rc_trajectory.png": lambda: plots.trajectory_zooms(cr, "RC", title="Figure 4 analogue: RC, calm scenario"),
+        "fig05_calm_nttc_trajectory.png": lambda: plots.trajectory_zooms(cn, "NTTC", title="Figure 5 analogue: NTTC, calm scenario"),
+        "fig06_calm_yaw.png": lambda: plots.yaw(both_c, title="Figure 6 analogue: yaw and desired-yaw band (calm)"),
+        "fig07_calm_error_x.png": lambda: plots.error(both_c, 0, title="Figure 7 analogue: x error (calm; start clipped)"),
+        "fig08_calm_error_y.png": lambda: plots.error(both_c, 1, title="Figure 8 analogue: y error (calm; start clipped)"),
+        "fig09_calm_error_yaw.png": lambda: plots.error(both_c, 2, title="Figure 9 analogue: yaw error (calm; start clipped)"),
+        "fig10_calm_velocities.png": lambda: plots.velocities(both_c, title="Figure 10 analogue: velocities (calm)"),
+        "fig11_calm_rc_inputs.png": lambda: plots.inputs(cr, "RC", "Figure 11 analogue: RC inputs (calm)", _input_note(cr)),
+        "fig12_calm_nttc_inputs.png": lambda: plots.inputs(cn, "NTTC", "Figure 12 analogue: NTTC inputs (calm)", _input_note(cn)),
+        "fig13_waves_rc_trajectory.png": lambda: plots.trajectory_snapshots(wr, "RC", title="Figure 13 analogue: RC under waves, "
+                                                                          "region circle and ship (triangle ×2) at 0, 10, 20, 80, 120, 200 s"),
+        "fig14_waves_rc_errors.png": lambda: plots.pose_errors(wr, "RC", "Figure 14 analogue: RC pose errors under waves"),
+        "fig15_waves_rc_inputs.png": lambda: plots.inputs(wr, "RC", "Figure 15 analogue: RC inputs under waves", _input_note(wr)),
+        "fig16_waves_nttc_trajectory.png": lambda: plots.trajectory_snapshots(wn, "NTTC", title="Figure 16 analogue: NTTC under waves, "
+                                                                            "region circle and ship (triangle ×2) at 0, 10, 20, 80, 120, 200 s"),
+        "fig17_waves_nttc_errors.png": lambda: plots.pose_errors(wn, "NTTC", "Figure 17 analogue: NTTC pose errors under waves"),
+        "fig18_waves_nttc_inputs.png": lambda: plots.inputs(wn, "NTTC", "Figure 18 analogue: NTTC inputs under waves", _input_note(wn)),
+        "extra_waves_relative_position.png": lambda: _relative_figure(waves),
+        "extra_waves_yaw_error.png": lambda: plots.error({"RC": wr, "NTTC": wn}, 2, title="Yaw error under waves (seed 0)"),
+        "extra_calm_estimates.png": lambda: plots.estimates(both_c, np.asarray(theta_true(cr.config.vessel.params())),
+                                                            "Adaptive estimates θ̂ (calm), true values dotted"),
+    }
+    written = []
+    out.mkdir(parents=True, exist_ok=True)
+    for name, make in figs.items():
+        if only is not None and name not in only:
+            continue
+        fig = make()
+        io.atomic_write(out / name, lambda f: fig.savefig(f, format="png", dpi=dpi))
+        written.append(out / name)
+    return written
+
+
+def _relative_figure(waves: dict):
+    wr, wn = waves["rc"]["result"], waves["nttc"]["result"]
+    runs = {"RC": wr, "NTTC": wn}
+    boxes = {}
+    for label, res in (("NTTC", wn), ("NTTC 2×K_s", waves["nttc"].get("ks2x"))):
+        if res is None:
+            continue
+        runs[label] = res
+        c = res.config
+        b = np.log1p(np.asarray(c.controller.omega)) / np.asarray(c.controller.ks_resolved(c.region))
+        boxes[label] = (b[0], b[1])
+    return plots.relative_position(runs, boxes, t_from=30.0,
+                                   title="Under waves, t ≥ 30 s: ship position relative to the region centre")
+
+
+# -----------------------------------------------------------------------------
+# Orchestration
+# -----------------------------------------------------------------------------
+
+def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, force: bool = False,
+        log: Callable = print, gallery: Optional[Path] = None) -> dict:
+    """Run everything into directory ``out`` and return the summary (also in reproduce.json)."""
+    t_start = time.perf_counter()
+    out = io.prepare_dir(out, force)
+    figdir, runs = out / "figures", out / "runs"
+    runs.mkdir(exist_ok=True)
+    jobs = jobs or min(2, os.cpu_count() or 1)
+    log(f"jaxusv reproduce ({size.name}): calm {size.calm_t_final:g} s, waves {size.waves_t_final:g} s, "
+        f"{size.mc_seeds} Monte Carlo seeds, {size.sensitivity_seeds} sensitivity seeds, {size.levels} step sizes, "
+        f"{jobs} worker thread(s) -> {out}")
+    tasks = {}
+    for mode in MODES:  # longest first
+        tasks[f"montecarlo {mode}"] = (lambda m=mode: _mc_task(m, size, seed, runs / f"mc_{m}"))
+    for mode in MODES:
+        for law in LAWS:
+            tasks[f"sensitivity {law} {mode}"] = (lambda l=law, m=mode: _sensitivity_task(l, m, size, seed))
+    for law in LAWS:
+        tasks[f"calm {law}"] = (lambda l=law: _calm_task(l, size, seed))
+        tasks[f"waves {law}"] = (lambda l=law: _waves_task(l, size, seed))
+    for mode in MODES:
+        for law in LAWS:
+            tasks[f"study {law} {mode}"] = (lambda l=law, m=mode: _study_task(l, m, size, seed))
+    r = _run_tasks(tasks, jobs, log)
+    t_compute = time.perf_counter() - t_start
+
+    calm = {law: r[f"calm {law}"] for law in LAWS}
+    waves = {law: r[f"waves {law}"] for law in LAWS}
+    studies = {(law, mode): r[f"study {law} {mode}"] for law in LAWS for mode in MODES}
+    mcs = {mode: r[f"montecarlo {mode}"] for mode in MODES}
+    sens = {(law, mode): r[f"sensitivity {law} {mode}"] for law in LAWS for mode in MODES}
+
+    for name, group in (("calm", calm), ("waves", waves)):
+        for law in LAWS:
+            d = runs / f"{name}_{law}"
+            d.mkdir(exist_ok=True)
+            io.write_run(d, group[law]["result"])
+    log("writing figures")
+    figures = make_figures(calm, waves, figdir)
+    from . import mc_plots
+
+    for mode, mc in mcs.items():
+        if mc.get("dir"):
+            figures += mc_plots.plot_dir(mc["dir"], figdir / f"mc_{mode}")
+    if gallery is not None:
+        Path(gallery).mkdir(parents=True, exist_ok=True)
+        make_figures(calm, waves, Path(gallery), dpi=55, only=GALLERY)
+
+    cfg_w = scenario("waves", size=size, seed=seed)
+    t2 = table2(studies, mcs, size)
+    io.write_json(out / "table2.json", t2)
+    (out / "table2.md").write_text(table2_md(t2, cfg_w))
+    sj = sensitivity(calm, sens)
+    io.write_json(out / "sensitivity.json", {"alternatives": [dataclasses.asdict(a) for a in alternatives(cfg_w)], **sj})
+    (out / "sensitivity.md").write_text(sensitivity_md(sj, size, cfg_w))
+    cl = build_claims(calm, waves, t2, sj)
+    mech = mechanisms(calm, waves, sj, cfg_w)
+    io.write_json(out / "claims.json", {"claims": cl, "mechanisms": mech})
+    (out / "claims.md").write_text(claims_md(cl, mech, size))
+
+    summary = {"kind": "reproduce", "size": dataclasses.asdict(size), "seed": seed, "jobs": jobs,
+               "wall_time_s": time.perf_counter() - t_start, "compute_time_s": t_compute,
+               "montecarlo_engine": {m: mc["engine"] for m, mc in mcs.items()},
+               "verdicts": {c["id"]: c["verdict"] for c in cl},
+               "figures": [str(p.relative_to(out)) for p in figures],
+               "provenance": io.provenance([seed])}
+    io.write_json(out / "reproduce.json", summary)
+    (out / "README.md").write_text(_index_md(summary, figures, out))
+    log(f"done in {summary['wall_time_s']:.0f} s: {out / 'table2.md'}, {out / 'claims.md'}, "
+        f"{out / 'sensitivity.md'}, {len(figures)} figures")
+    return summary
+
+
+def _index_md(summary: dict, figures: list, out: Path) -> str:
+    L = [f"# jaxusv reproduce ({summary['size']['name']})", "",
+         f"Wall time {summary['wall_time_s']:.0f} s on {summary['provenance']['device']} "
+         f"({summary['provenance']['cpu_count']} CPUs, {summary['jobs']} worker threads), jax {summary['provenance']['jax']}.", "",
+         "- [table2.md](table2.md): Table 2 of the paper next to this reproduction",
+         "- [claims.md](claims.md): the paper's claims with evidence and verdicts",
+         "- [sensitivity.md](sensitivity.md): how the results move under each alternative resolution of the paper's gaps",
+         "- runs/: the single runs (summary.json, trajectories.npz) and the Monte Carlo run directories", "",
+         "## Figures", ""]
+    for p in figures:
+        rel = p.relative_to(out)
+        L.append(f"- [{rel}]({rel}): {FIGURES.get(p.name, 'Monte Carlo distribution (jaxusv.mc_plots)')}")
+    return "\n".join(L) + "\n"
+
+
+# -----------------------------------------------------------------------------
+# Command line
+# -----------------------------------------------------------------------------
+
+def _arguments(p, common) -> None:
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
+    p.add_argument("--quick", action="store_true",
+                   help=f"fast version for CI: calm {QUICK.calm_t_final:g} s, waves {QUICK.waves_t_final:g} s, "
+                        f"{QUICK.mc_seeds} seeds, {QUICK.levels} step sizes")
+    p.add_argument("--seeds", type=int, help=f"Monte Carlo wave seeds (default {FULL.mc_seeds}; quick {QUICK.mc_seeds})")
+    p.add_argument("--sensitivity-seeds", type=int,
+                   help=f"wave seeds per sensitivity row (default {FULL.sensitivity_seeds}; quick {QUICK.sensitivity_seeds})")
+    p.add_argument("--levels", type=int, help=f"step sizes of the study, dt/2^j (default {FULL.levels}; quick {QUICK.levels})")
+    p.add_argument("--seed", type=int, default=0, help="base seed (default 0, as sweeps/paper_waves.toml)")
+    p.add_argument("--jobs", type=int, help="worker threads (default min(2, CPUs))")
+    p.add_argument("--gallery", metavar="DIR", help="also write the README gallery figures, small, into DIR (e.g. docs)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+@commands.command("reproduce", "rerun the paper's Section 4: Figures 4-18, Table 2 with Monte Carlo, claims, "
+                  "sensitivity to the paper's gaps", _arguments)
+def cmd_reproduce(args) -> int:
+    size = QUICK if args.quick else FULL
+    changes = {}
+    for name, attr, low in (("--seeds", "seeds", 2), ("--sensitivity-seeds", "sensitivity_seeds", 2),
+                            ("--levels", "levels", 1), ("--jobs", "jobs", 1)):
+        v = getattr(args, attr)
+        if v is not None and v < low:
+            raise ConfigError(f"{name}: must be >= {low}, got {v}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
+    if args.seeds is not None:
+        changes["mc_seeds"] = args.seeds
+    if args.sensitivity_seeds is not None:
+        changes["sensitivity_seeds"] = args.sensitivity_seeds
+    if args.levels is not None:
+        changes["levels"] = args.levels
+    if changes:
+        size = dataclasses.replace(size, name=size.name + "+custom" if size is QUICK else "custom", **changes)
+        if size.name == "custom" and size.mc_seeds == FULL.mc_seeds and size.levels == FULL.levels \
+                and size.sensitivity_seeds == FULL.sensitivity_seeds:
+            size = dataclasses.replace(size, name="full")
+    log = (lambda *a, **k: None) if args.quiet else (lambda msg: print(msg, flush=True))
+    run(args.out, size, seed=args.seed, jobs=args.jobs, force=args.force, log=log,
+        gallery=Path(args.gallery) if args.gallery else None)
+    return 0

@@ -20,10 +20,10 @@ def err(raw):
 def test_defaults_are_the_paper_preset():
     cfg = load_config(None)
     assert cfg.controller.kp == (2.0, 2.0, 400.0) and cfg.controller.beta == (10.0, 10.0, 1000.0)
-    assert cfg.simulation.dt == 0.005 and cfg.region.yaw_bound == pytest.approx(math.pi / 36)
+    assert cfg.simulation.dt == 0.005 and cfg.region.yaw_bound == 0.08726646 == pytest.approx(math.pi / 36)
     assert cfg.controller.sigma[2] == 0.001745  # R8
     ks = cfg.controller.ks_resolved(cfg.region)  # R7
-    assert ks[0] == pytest.approx(math.log(1.5) / 1.9) and ks[2] == pytest.approx(math.log(1.5) / (math.pi / 36 - 0.001745))
+    assert ks[0] == pytest.approx(math.log(1.5) / 1.9) and ks[2] == pytest.approx(math.log(1.5) / (0.08726646 - 0.001745))
     assert cfg.vessel.params().Yvv == -36.2823
 
 

@@ -1,0 +1,398 @@
+"""Monte Carlo engine: [montecarlo] validation, determinism across chunk sizes, devices
+and processes, kill-and-resume, statistics, results files, xarray, plots.
+
+Every engine run is the tiny sweeps/mc_small.toml cut to 1 s and one law:
+2 gain sets x 2 spread levels x 2 perturbations x 4 seeds = 32 trajectories, lane 8.
+Compiling the rollout dominates the cost, so the in-process runs share one kernel
+(it does not depend on the chunk size) and the subprocesses share a compilation cache.
+"""
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxusv  # noqa: F401  (x64)
+from jaxusv import montecarlo as mc
+from jaxusv import vessel as vs
+from jaxusv.cli import main
+from jaxusv.config import ConfigError, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ROOT / "sweeps" / "mc_small.toml"
+CHANGES = {"simulation.t_final": 1.0, "montecarlo.laws": ["nttc"], "montecarlo.record": 0,
+           "montecarlo.chunk_size": 8}
+CLI_SETS = ["--set", "simulation.t_final=1.0", "--set", 'montecarlo.laws=["nttc"]',
+            "--set", "montecarlo.record=0", "--set", "montecarlo.chunk_size=8"]
+SUBPROCESS_TIMEOUT = 600
+
+
+def small(**extra):
+    return load_config(SMALL, {**CHANGES, **extra})
+
+
+def cfg_with(mc_table=None, **sections):
+    raw = {"simulation": {"t_final": 1.0}, "montecarlo": mc_table or {}}
+    raw.update(sections)
+    return load_config(raw)
+
+
+def assert_same_results(path, res):
+    with np.load(Path(path) / "results.npz") as z:
+        for name, arr in res.metrics["nttc"].items():
+            np.testing.assert_array_equal(z[f"nttc.{name}"], arr, err_msg=name)
+
+
+# -----------------------------------------------------------------------------
+# config section (no compilation)
+# -----------------------------------------------------------------------------
+
+def test_defaults_and_layout():
+    plan = mc.make_plan(cfg_with())
+    assert [lp.law for lp in plan.laws] == ["nttc"]
+    assert plan.laws[0].shape == (1, 1, 1, 1)
+    assert plan.chunk_size == 4096 and plan.mc.lane == 64
+    sec = load_config(SMALL).extra["montecarlo"]
+    assert sec.to_dict()["spread"] == [0.0, 0.1] and sec.seeds == 4
+    plan = mc.make_plan(load_config(SMALL))
+    assert [lp.law for lp in plan.laws] == ["rc", "nttc"]
+    assert plan.laws[0].shape == (2, 2, 2, 4)
+    assert [j.name for j in plan.jobs()][:3] == ["rc-00000.npz", "rc-00001.npz", "nttc-00000.npz"]
+    assert plan.jobs()[-1].name == "nttc-record.npz"
+
+
+def test_chunk_size_rounds_up_to_lane():
+    plan = mc.make_plan(cfg_with({"seeds": 30, "chunk_size": 10, "lane": 8}))
+    assert plan.chunk_size == 16
+    assert plan.laws[0].chunks == [(0, 16), (16, 30)]
+
+
+@pytest.mark.parametrize("table, sections, start", [
+    ({"bogus": 1}, {}, "montecarlo.bogus: unknown key"),
+    ({"seeds": 0}, {}, "montecarlo.seeds: must be >= 1"),
+    ({"grid": {"beta": [[10.0, 10.0, 1000.0], [5.0, 5.0, 500.0], [1.0, -1.0, 1.0]]}}, {}, "montecarlo.grid.beta[2]:"),
+    ({"grid": {"eps": [5.0], "beta": [[10.0, 10.0, 1000.0], [10.0, 10.0, 1e5]]}}, {}, "montecarlo.grid.beta[1]:"),
+    ({"gains": [{"eps": 2.0}, {"sigma": [3.0, 0.1, 0.001]}]}, {}, "montecarlo.gains[1].sigma:"),
+    ({"gains": [{"kp": [1.0, 2.0]}]}, {}, "montecarlo.gains[0].kp:"),
+    ({"grid": {"law": ["rc", "pid"]}}, {}, "montecarlo.grid.law[1]:"),
+    ({"grid": {"period": [0.01]}}, {}, "montecarlo.grid.period: not a gain-set key"),
+    ({"grid": {"beta": []}}, {}, "montecarlo.grid.beta: expected a non-empty list"),
+    ({"spread": 1.5}, {}, "montecarlo.spread: a relative spread must be < 1"),
+    ({"spread": [0.0, {"Foo": 0.1}]}, {}, "montecarlo.spread[1].Foo: unknown vessel coefficient"),
+    ({"distribution": "cauchy"}, {}, "montecarlo.distribution:"),
+    ({"initial_spread": [0.1, 0.1]}, {}, "montecarlo.initial_spread:"),
+    ({"record": 5}, {}, "montecarlo.record: 5 exceeds"),
+    ({"laws": ["rc", "rc"]}, {}, "montecarlo.laws: a law is listed twice"),
+    # m33 = 1.76 + 1.0 (1 - 0.2) -> 362 -> 391 1/s: 391 * 0.0075 > 2.78
+    ({"spread": [0.0, 0.2]}, {"simulation": {"t_final": 1.5, "dt": 0.0075}}, "montecarlo.spread[1]: the lightest"),
+])
+def test_bad_input_names_the_key(table, sections, start):
+    raw = {"simulation": {"t_final": 1.0}, "montecarlo": table, **sections}
+    with pytest.raises(ConfigError) as e:
+        load_config(raw)
+    msg = str(e.value)
+    assert msg.startswith(start), msg
+    assert "\n" not in msg
+
+
+def test_rk4_bound_message_names_largest_dt():
+    with pytest.raises(ConfigError, match=r"montecarlo\.grid\.beta\[1\]: simulation\.dt: .*largest stable dt"):
+        cfg_with({"grid": {"beta": [[10.0, 10.0, 1000.0], [10.0, 10.0, 1e5]]}})
+
+
+def test_ks_recomputed_per_gain_set():
+    plan = mc.make_plan(cfg_with({"grid": {"sigma": [[0.1, 0.1, 0.001745], [0.5, 0.5, 0.01]]}}))
+    R = np.array([2.0, 2.0, math.pi / 36])
+    for gs, sigma in zip(plan.laws[0].gain_sets, ([0.1, 0.1, 0.001745], [0.5, 0.5, 0.01])):
+        np.testing.assert_allclose(gs.gains.ks, np.log1p(0.5) / (R - np.array(sigma)), rtol=1e-14)
+    # a base ks stays as given (and must still satisfy the bound)
+    plan = mc.make_plan(cfg_with({"grid": {"sigma": [[0.1, 0.1, 0.001745]]}},
+                                 controller={"ks": [1.0, 1.0, 20.0]}))
+    np.testing.assert_array_equal(plan.laws[0].gain_sets[0].gains.ks, [1.0, 1.0, 20.0])
+
+
+def test_gain_sets_group_by_law():
+    plan = mc.make_plan(cfg_with({"grid": {"law": ["rc", "nttc"], "eps": [2.0, 5.0]}}))
+    assert [lp.law for lp in plan.laws] == ["nttc", "rc"]
+    assert [gs.overrides for gs in plan.law("rc").gain_sets] == [{"law": "rc", "eps": 2.0}, {"law": "rc", "eps": 5.0}]
+    assert plan.law("nttc").shape == (2, 1, 1, 1)
+    plan = mc.make_plan(cfg_with({"laws": ["rc", "nttc"], "gains": [{"beta": [5.0, 5.0, 500.0]}, {"law": "rc", "eps": 3.0}],
+                                  "grid": {"kp": [[1.0, 1.0, 100.0], [2.0, 2.0, 400.0]]}}))
+    assert [len(plan.law(law).gain_sets) for law in ("rc", "nttc")] == [4, 3]
+    assert [gs.index for gs in plan.law("nttc").gain_sets] == [0, 2, 3]
+    np.testing.assert_array_equal(plan.law("rc").gain_sets[1].gains.eps, 3.0)
+    with pytest.raises(ConfigError, match=r"montecarlo\.laws: 'nttc' has no gain set"):
+        cfg_with({"laws": ["nttc"], "gains": [{"law": "rc"}]})
+
+
+def test_perturbations_follow_the_documented_keys():
+    """Level 0 is the nominal vessel; level l scales the same unit draw; inertial terms stay
+    nominal under a scalar spread; the draw is fold_in(fold_in(key(seed), 2**31-1), p)."""
+    cfg = small(**{"montecarlo.spread": [0.0, 0.1, 0.2], "montecarlo.initial_spread": [0.5, 0.5, 0.05]})
+    plan = mc.make_plan(cfg)
+    lp = plan.laws[0]
+    tab = mc.tables(plan, lp)
+    f = jax.jit(jax.vmap(lambda i: mc.trajectory_inputs(tab, i, lp.shape, plan.seed, "uniform", False, False)))
+    idx = np.array([np.ravel_multi_index((1, l, 1, 3), lp.shape) for l in range(3)], np.int32)
+    vessel, gains, initial, s = f(idx)
+    nominal = np.array(vs.preset("paper"))
+    v = np.stack([np.asarray(x) for x in vessel], axis=1)  # (3 levels, 23)
+    np.testing.assert_array_equal(v[0], nominal)
+    hydro = np.array([n in vs.HYDRODYNAMIC for n in vs.COEFFICIENTS])
+    np.testing.assert_array_equal(v[:, ~hydro], np.broadcast_to(nominal[~hydro], (3, (~hydro).sum())))
+    np.testing.assert_allclose(v[2] - nominal, 2 * (v[1] - nominal), rtol=1e-12, atol=1e-15)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), 2**31 - 1), 1)
+    k_vessel, k_eta = jax.random.split(key)
+    u = np.asarray(jax.random.uniform(k_vessel, (23,), jnp.float64, -1.0, 1.0))
+    np.testing.assert_allclose(v[1], nominal * (1 + 0.1 * hydro * u), rtol=1e-15)
+    u_eta = np.asarray(jax.random.uniform(k_eta, (3,), jnp.float64, -1.0, 1.0))
+    np.testing.assert_allclose(initial.eta[0], np.array([-10.0, -10.0, 0.0]) + np.array([0.5, 0.5, 0.05]) * u_eta)
+    np.testing.assert_array_equal(gains.beta[0], [8.0, 8.0, 800.0])
+    assert list(np.asarray(s)) == [3, 3, 3]
+
+
+# -----------------------------------------------------------------------------
+# engine runs (in process: one compiled kernel shared by all)
+# -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    """A persistent compilation cache shared by this module's runs and its subprocesses
+    (compiling the rollout takes far longer than running these tiny batches)."""
+    path = tmp_path_factory.mktemp("jax_cache")
+    try:
+        from jax._src import compilation_cache as cc
+    except ImportError:  # private module moved: run without the in-process cache
+        yield path
+        return
+    saved = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                                                 "jax_persistent_cache_min_entry_size_bytes")}
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    cc.reset_cache()
+    yield path
+    for k, v in saved.items():
+        jax.config.update(k, v)
+    cc.reset_cache()
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory, cache_dir):
+    out = tmp_path_factory.mktemp("mc") / "base"
+    return mc.run(small(**{"montecarlo.record": 2}), out)
+
+
+def test_results_layout(baseline):
+    m = baseline.metrics["nttc"]
+    assert m["rms_tau"].shape == (2, 2, 2, 4, 3) and m["diverged"].shape == (2, 2, 2, 4)
+    s = baseline.summary
+    assert s["kind"] == "montecarlo" and s["n_trajectories"] == 32 and s["axes"] == list(mc.AXES)
+    assert s["shape"] == {"nttc": [2, 2, 2, 4]} and len(s["groups"]) == 4
+    assert s["provenance"]["seeds"] == [0] and s["config"]["montecarlo"]["seeds"] == 4
+    assert s["timing"]["trajectories_per_s"] > 0 and s["timing"]["peak_rss_mib"] > 0
+    assert sorted(p.name for p in (baseline.path / "chunks").iterdir()) == \
+        ["nttc-00000.npz", "nttc-00001.npz", "nttc-00002.npz", "nttc-00003.npz", "nttc-record.npz"]
+    with np.load(baseline.path / "results.npz") as z:
+        meta = json.loads(str(z["meta"]))
+    assert meta["axes"] == ["gain_set", "level", "perturbation", "seed"]
+    assert meta["gain_sets"]["nttc"] == ["beta=[10.0, 10.0, 1000.0]", "beta=[8.0, 8.0, 800.0]"]
+    assert meta["levels"] == ["spread=0", "spread=0.1"]
+    assert not m["diverged"].any()
+    # common random numbers: perturbations differ, so trajectories differ
+    assert not np.array_equal(m["final_eta"][0, 1, 0], m["final_eta"][0, 1, 1])
+
+
+def test_summary_statistics_match_the_arrays(baseline):
+    m = baseline.metrics["nttc"]
+    g = baseline.groups("nttc", gain_set=1, level=1)[0]
+    x = m["tau_total_variation"][1, 1].reshape(-1, 3)
+    st = g["metrics"]["tau_total_variation"]
+    np.testing.assert_allclose(st["mean"], x.mean(axis=0), rtol=1e-13)
+    np.testing.assert_allclose(st["std"], x.std(axis=0, ddof=1), rtol=1e-12)
+    np.testing.assert_allclose(st["q95"], np.quantile(x, 0.95, axis=0), rtol=1e-13)
+    half = 2.3646242510102993 * x.std(axis=0, ddof=1) / math.sqrt(8)  # t_{0.975, 7}
+    np.testing.assert_allclose(st["ci95_high"], x.mean(axis=0) + half, rtol=1e-9)
+    assert g["n"] == 8 and g["n_diverged"] == 0 and g["gain_label"] == "beta=[8.0, 8.0, 800.0]"
+    assert json.loads((baseline.path / "summary.json").read_text())["groups"][3]["metrics"]["rms_tau"]["n"] == [8] * 3
+
+
+def test_results_do_not_depend_on_chunk_size(baseline, tmp_path):
+    res = mc.run(small(**{"montecarlo.chunk_size": 24}), tmp_path / "c24")
+    assert res.summary["n_chunks"] == 2
+    for name, arr in baseline.metrics["nttc"].items():
+        np.testing.assert_array_equal(res.metrics["nttc"][name], arr, err_msg=name)
+
+
+def test_trajectory_equals_a_single_rollout(baseline):
+    """Trajectory (g=1, l=1, p=1, s=2) is run_one on the documented perturbed params and wave key."""
+    from jaxusv.scenario import build
+    from jaxusv.simulate import run_one, trajectory_key
+
+    cfg = small()
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), 2**31 - 1), 1)
+    k_vessel, k_eta = jax.random.split(key)
+    u = np.asarray(jax.random.uniform(k_vessel, (23,), jnp.float64, -1.0, 1.0))
+    u_eta = np.asarray(jax.random.uniform(k_eta, (3,), jnp.float64, -1.0, 1.0))
+    hydro = np.array([n in vs.HYDRODYNAMIC for n in vs.COEFFICIENTS])
+    factors = 1 + 0.1 * hydro * u
+    changes = {f"vessel.{n}": float(c * f) for n, c, f in zip(vs.COEFFICIENTS, vs.preset("paper"), factors)}
+    changes["controller.beta"] = [8.0, 8.0, 800.0]
+    changes["initial.eta"] = [float(x) for x in np.array([-10.0, -10.0, 0.0]) + np.array([0.5, 0.5, 0.05]) * u_eta]
+    s, p = build(cfg.updated(changes), record=False)
+    out = run_one(s, p, trajectory_key(0, 2))
+    m = baseline.metrics["nttc"]
+    for name in ("rms_tau", "final_eta", "tau_total_variation", "max_abs_tau", "mean_potential"):
+        np.testing.assert_allclose(m[name][1, 1, 1, 2], np.asarray(getattr(out.metrics, name)), rtol=1e-9, atol=1e-12)
+
+
+def test_recorded_trajectories(baseline):
+    rec = baseline.record("nttc")
+    n_samples = 1.0 / 0.005 // 20 + 1
+    assert rec["eta"].shape == (2, n_samples, 3) and rec["theta_hat"].shape == (2, n_samples, 8)
+    assert rec["t"].shape == (2, n_samples)
+    np.testing.assert_array_equal(rec["index_axes"], [[0, 0, 0, 0], [0, 0, 0, 1]])
+    np.testing.assert_allclose(rec["eta"][:, -1], baseline.metrics["nttc"]["final_eta"][0, 0, 0, :2], rtol=1e-12)
+
+
+def test_diverged_are_counted_and_excluded():
+    rng = np.random.default_rng(1)
+    shape = (1, 1, 2, 5)
+    m = {name: rng.uniform(1, 2, size=shape + ((3,) if name in mc.VECTOR_METRICS else ()))
+         for name in mc.Metrics._fields}
+    m["diverged"] = np.zeros(shape, bool)
+    m["diverged"][0, 0, 1, 3:] = True
+    m["rms_tau"][0, 0, 1, 3:] = 1e9  # garbage of diverged trajectories
+    m["first_entry_time"][0, 0, 0, :2] = np.nan  # never entered
+    m["left_after_entry"] = np.zeros(shape, bool)
+    m["left_after_entry"][0, 0, 0, 0] = True  # never entered: not counted
+    m["left_after_entry"][0, 0, 0, 2:4] = True
+    m["left_after_entry"][0, 0, 1, 4] = True  # diverged: not counted
+    g = mc._group_stats(m, 0, 0)
+    assert (g["n"], g["n_diverged"], g["n_valid"]) == (10, 2, 8)
+    ok = ~m["diverged"][0, 0].reshape(-1)
+    np.testing.assert_allclose(g["metrics"]["rms_tau"]["mean"], m["rms_tau"][0, 0].reshape(-1, 3)[ok].mean(axis=0))
+    assert g["metrics"]["first_entry_time"]["n"] == 6
+    assert (g["entered"]["count"], g["entered"]["n"]) == (6, 8)
+    lae = g["left_after_entry"]
+    assert (lae["count"], lae["n"]) == (2, 6) and lae["p"] == pytest.approx(1 / 3)
+    from jaxusv.stats import wilson
+    assert (lae["low"], lae["high"]) == pytest.approx(wilson(2, 6)[1:])
+
+
+def test_to_xarray(baseline):
+    pytest.importorskip("xarray")
+    ds = mc.load(baseline.path).to_xarray()
+    assert ds["rms_tau"].dims == ("gain_set", "level", "perturbation", "seed", "dof")
+    assert ds.sizes["seed"] == 4 and list(ds["dof"].values) == ["u", "v", "r"]
+    np.testing.assert_array_equal(ds["rms_tau"].values, baseline.metrics["nttc"]["rms_tau"])
+    assert ds["gain_label"].values[1] == "beta=[8.0, 8.0, 800.0]" and ds.attrs["law"] == "nttc"
+    mean = ds["in_region_fraction"].where(~ds["diverged"]).mean(("perturbation", "seed"))
+    assert mean.dims == ("gain_set", "level")
+
+
+def test_plot_command(baseline, tmp_path):
+    assert main(["plot", str(baseline.path), "--out", str(tmp_path), "--quiet"]) == 0
+    for name in ("rms_tau.png", "in_region_fraction.png", "boundary_fraction.png"):
+        data = (tmp_path / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+
+
+def test_cli_errors_are_one_line(baseline, tmp_path, capsys):
+    rc = main(["montecarlo", str(SMALL), "--set", "montecarlo.grid={beta = [[1.0, -1.0, 1.0]]}",
+               "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("jaxusv: error: montecarlo.grid.beta[0]:") and "\n" not in err
+    rc = main(["montecarlo", str(SMALL), "--set", "montecarlo.seeds=5", "--resume", str(baseline.path)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "differs from the run written there" in err
+    assert main(["montecarlo", str(SMALL)]) == 2
+    assert main(["montecarlo", str(SMALL), *CLI_SETS, "--out", str(baseline.path)]) == 2  # not empty, no --force
+    assert main(["plot", str(tmp_path)]) == 2
+
+
+# -----------------------------------------------------------------------------
+# subprocesses: interruption, several devices, several processes
+# -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def env(cache_dir):
+    e = dict(os.environ)
+    e.update(JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+             JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONPATH=str(ROOT))
+    e.pop("XLA_FLAGS", None)
+    return e
+
+
+def cli(out, *extra):
+    return [sys.executable, "-m", "jaxusv", "montecarlo", str(SMALL), *CLI_SETS, "--out", str(out), "--quiet", *extra]
+
+
+def test_kill_and_resume(baseline, env, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(cli(out), env={**env, "JAXUSV_MC_CHUNK_DELAY": "5"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + SUBPROCESS_TIMEOUT
+        while not list((out / "chunks").glob("nttc-*.npz")):
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            assert time.monotonic() < deadline, "no chunk written in time"
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    written = sorted((out / "chunks").glob("nttc-*.npz"))
+    assert 1 <= len(written) < 4
+    stamps = {p.name: p.stat().st_mtime_ns for p in written}
+    assert not (out / "summary.json").exists()
+    # resume in this process (its kernel is already compiled), through the CLI
+    assert main(["montecarlo", "--resume", str(out), "--quiet"]) == 0
+    assert_same_results(out, baseline)
+    assert {p.name: p.stat().st_mtime_ns for p in written} == stamps  # chunks written before were kept
+    s = json.loads((out / "summary.json").read_text())
+    assert s["timing"]["jobs_computed_here"] == 4 - len(written)
+
+
+def test_four_devices_match_one(baseline, env, tmp_path):
+    out = tmp_path / "dev4"
+    r = subprocess.run(cli(out), env={**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
+                       capture_output=True, timeout=SUBPROCESS_TIMEOUT)
+    assert r.returncode == 0, r.stderr.decode()[-2000:]
+    with np.load(out / "chunks" / "nttc-00000.npz") as z:
+        assert int(z["n_devices"]) == 4
+    assert_same_results(out, baseline)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_match_one(baseline, env, tmp_path):
+    out = tmp_path / "two"
+    coord = f"127.0.0.1:{_free_port()}"
+    procs = [subprocess.Popen(cli(out, "--coordinator", coord, "--num-processes", "2", "--process-id", str(i)),
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in (0, 1)]
+    errs = []
+    try:
+        for p in procs:
+            _, err = p.communicate(timeout=SUBPROCESS_TIMEOUT)
+            errs.append(err.decode()[-2000:])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [0, 0], errs
+    s = json.loads((out / "summary.json").read_text())
+    assert s["timing"]["n_processes"] == 2 and s["timing"]["jobs_computed_here"] == 2
+    assert_same_results(out, baseline)
