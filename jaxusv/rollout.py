@@ -140,11 +140,12 @@ def _applied(s: Settings, p: Params, plant: Plant, tau_cmd):
 
 
 def _vector_field(s: Settings, p: Params, t, plant: Plant, tau_wave, held):
+    """(d plant / dt, (tau applied, delta_eta or None))."""
     if s.sampling == "sampled":
-        tau_cmd, theta_dot = held
+        (tau_cmd, theta_dot), d = held, None
     else:
         out = _law(s, p, t, plant)
-        tau_cmd, theta_dot = out.tau, out.theta_hat_dot
+        tau_cmd, theta_dot, d = out.tau, out.theta_hat_dot, out.delta_eta
     tau = _applied(s, p, plant, tau_cmd)
     if s.lag:
         T = p.time_constant
@@ -154,18 +155,20 @@ def _vector_field(s: Settings, p: Params, t, plant: Plant, tau_wave, held):
         tau_act_dot = jnp.zeros_like(plant.tau_act)
     v = p.vessel
     rhs = tau + tau_wave - coriolis_matrix(v, plant.nu) @ plant.nu - damping_matrix(v, plant.nu) @ plant.nu
-    return Plant(eta_dot(plant.eta, plant.nu), solve_mass(v, rhs), theta_dot, tau_act_dot)
+    return Plant(eta_dot(plant.eta, plant.nu), solve_mass(v, rhs), theta_dot, tau_act_dot), (tau, d)
 
 
 def rk4(f, t, x, dt):
-    """One classic RK4 step of x' = f(t, x) for a pytree x."""
+    """One classic RK4 step of x' = f(t, x) for a pytree x; ``f`` returns (x', aux).
+    Returns (x_next, aux of the first stage)."""
     add = lambda a, b, c: jax.tree_util.tree_map(lambda ai, bi: ai + c * bi, a, b)
-    k1 = f(t, x)
-    k2 = f(t + 0.5 * dt, add(x, k1, 0.5 * dt))
-    k3 = f(t + 0.5 * dt, add(x, k2, 0.5 * dt))
-    k4 = f(t + dt, add(x, k3, dt))
-    return jax.tree_util.tree_map(
+    k1, aux = f(t, x)
+    k2, _ = f(t + 0.5 * dt, add(x, k1, 0.5 * dt))
+    k3, _ = f(t + 0.5 * dt, add(x, k2, 0.5 * dt))
+    k4, _ = f(t + dt, add(x, k3, dt))
+    x_next = jax.tree_util.tree_map(
         lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
+    return x_next, aux
 
 
 def initial_state(s: Settings, p: Params) -> State:
@@ -193,28 +196,30 @@ def _prepare(s: Settings, p: Params, k, state: State) -> State:
     return jax.lax.cond(k % s.period_steps == 0, sample, lambda st: st, state)
 
 
+def _delta_eta(s: Settings, p: Params, t, eta):
+    return rg.delta_eta(eta, s.eta0_fn()(p.trajectory, t, eta))
+
+
 def _observe(s: Settings, p: Params, k, state: State):
-    """(tau_k applied over step k, delta_eta_k) at the start of step k."""
+    """(tau_k applied over step k, delta_eta_k) at the start of step k, without stepping."""
     t = _time(s, k)
     plant = state.plant
     if s.sampling == "sampled":
-        tau_cmd = state.held_tau
-        d = rg.delta_eta(plant.eta, s.eta0_fn()(p.trajectory, t, plant.eta))
-    else:
-        out = _law(s, p, t, plant)
-        tau_cmd, d = out.tau, out.delta_eta
-    return _applied(s, p, plant, tau_cmd), d
+        return _applied(s, p, plant, state.held_tau), _delta_eta(s, p, t, plant.eta)
+    out = _law(s, p, t, plant)
+    return _applied(s, p, plant, out.tau), out.delta_eta
 
 
 def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State, acc: mt.Accumulator):
     state = _prepare(s, p, k, state)
     t = _time(s, k)
-    tau_k, d_k = _observe(s, p, k, state)
-    acc = mt.accumulate(acc, p.region, p.gains.kp, t, tau_k, d_k, state.diverged)
-
     tau_wave = wv.force(wave_model, state.wave) if s.waves else jnp.zeros(3, s.dtype)
     held = (state.held_tau, state.held_theta_dot)
-    plant = rk4(lambda tt, x: _vector_field(s, p, tt, x, tau_wave, held), t, state.plant, s.dt)
+    # Continuous mode: the first RK4 stage is the law at x_k, so it also gives tau_k.
+    plant, (tau_k, d_k) = rk4(lambda tt, x: _vector_field(s, p, tt, x, tau_wave, held), t, state.plant, s.dt)
+    if d_k is None:
+        d_k = _delta_eta(s, p, t, state.plant.eta)
+    acc = mt.accumulate(acc, p.region, p.gains.kp, t, tau_k, d_k, state.diverged)
 
     wave = state.wave
     if s.waves:
@@ -279,6 +284,6 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool = False) -> Rollout:
         last = _sample(s, p, jnp.asarray(n_blocks * s.record_every), state)
         record = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
     t_N = _time(s, jnp.asarray(s.n_steps))
-    d_N = rg.delta_eta(state.plant.eta, s.eta0_fn()(p.trajectory, t_N, state.plant.eta))
+    d_N = _delta_eta(s, p, t_N, state.plant.eta)
     metrics = mt.finalise(acc, s.n_steps, s.t_final, state.plant.eta, d_N, state.diverged)
     return Rollout(metrics, record, state)
