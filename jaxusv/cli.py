@@ -60,7 +60,8 @@ def cmd_simulate(args) -> int:
         fmt = lambda a: "[" + ", ".join(f"{x:.4g}" for x in a) + "]"
         print(f"{cfg.controller.law} {cfg.controller.sampling} dt={cfg.simulation.dt:g}s "
               f"t_final={cfg.simulation.t_final:g}s: rms_tau={fmt(m['rms_tau'][0])} "
-              f"in_region={m['in_region_fraction'][0]:.3f} wall={res.wall_time_s:.2f}s -> {out}")
+              f"in_region={m['in_region_fraction'][0]:.3f} wall={res.wall_time_s:.2f}s "
+              f"(compile {res.compile_time_s:.2f}s) -> {out}")
     return 0
 
 

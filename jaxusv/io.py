@@ -96,6 +96,7 @@ def write_run(out_dir, result, extra: dict | None = None) -> None:
         "n_trajectories": len(result.seeds),
         "trajectories": [dict(index=i, seed=s, **m) for i, (s, m) in enumerate(zip(result.seeds, per_trajectory(result.metrics)))],
         "wall_time_s": result.wall_time_s,
+        "compile_time_s": result.compile_time_s,
         "config": cfg.to_dict(),
         "provenance": provenance(result.seeds),
         **(extra or {}),

@@ -37,7 +37,8 @@ class Result:
     metrics: dict      # name -> np.ndarray (1, ...) per-trajectory metrics
     record: dict       # name -> np.ndarray (1, n_samples, k); empty if not recorded
     seeds: list
-    wall_time_s: float
+    wall_time_s: float      # compile + run
+    compile_time_s: float = float("nan")
 
     def __getitem__(self, name):
         return self.record[name] if name in self.record else self.metrics[name]
@@ -59,10 +60,12 @@ def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Opti
         cfg = cfg.updated(changes)
     settings, params = build(cfg, trajectory_fn, record)
     seed = cfg.simulation.seed
+    key = trajectory_key(seed, 0)
     start = time.perf_counter()
-    out = run_one(settings, params, trajectory_key(seed, 0))
-    out = jax.block_until_ready(out)
+    compiled = run_one.lower(settings, params, key).compile()
+    compiled_at = time.perf_counter()
+    out = jax.block_until_ready(compiled(params, key))
     wall = time.perf_counter() - start
     metrics = {k: np.asarray(v)[None] for k, v in out.metrics._asdict().items()}
     rec = {k: np.asarray(v)[None] for k, v in out.record._asdict().items()} if record else {}
-    return Result(cfg, metrics, rec, [seed], wall)
+    return Result(cfg, metrics, rec, [seed], wall, compiled_at - start)
