@@ -841,8 +841,9 @@ class MonteCarloResult:
         if len(laws) == 1:
             return dataset(laws[0])
         ds = xr.concat([dataset(n).drop_vars("gain_label") for n in laws], dim="law")
-        return ds.assign_coords(law=laws, gain_label=(("law", "gain_set"),
-                                                       [list(self.meta["gain_sets"][n]) for n in laws]))
+        ds = ds.assign_coords(law=laws, gain_label=(("law", "gain_set"), [list(self.meta["gain_sets"][n]) for n in laws]))
+        ds.attrs = {"laws": ",".join(laws), "base_seed": self.meta["seed"]}
+        return ds
 
 
 Result = MonteCarloResult

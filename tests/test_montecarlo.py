@@ -111,7 +111,7 @@ def test_rk4_bound_message_names_largest_dt():
 
 def test_ks_recomputed_per_gain_set():
     plan = mc.make_plan(cfg_with({"grid": {"sigma": [[0.1, 0.1, 0.001745], [0.5, 0.5, 0.01]]}}))
-    R = np.array([2.0, 2.0, math.pi / 36])
+    R = np.array([2.0, 2.0, 0.08726646])
     for gs, sigma in zip(plan.laws[0].gain_sets, ([0.1, 0.1, 0.001745], [0.5, 0.5, 0.01])):
         np.testing.assert_allclose(gs.gains.ks, np.log1p(0.5) / (R - np.array(sigma)), rtol=1e-14)
     # a base ks stays as given (and must still satisfy the bound)
@@ -298,6 +298,21 @@ def test_to_xarray(baseline):
     assert ds["gain_label"].values[1] == "beta=[8.0, 8.0, 800.0]" and ds.attrs["law"] == "nttc"
     mean = ds["in_region_fraction"].where(~ds["diverged"]).mean(("perturbation", "seed"))
     assert mean.dims == ("gain_set", "level")
+
+
+def test_to_xarray_stacks_laws(tmp_path):
+    pytest.importorskip("xarray")
+    shape = (1, 3, 1, 5)
+    metrics = {law: {"rms_tau": np.full(shape + (3,), float(i)), "diverged": np.zeros(shape, bool)}
+               for i, law in enumerate(("rc", "nttc"))}
+    meta = {"axes": list(mc.AXES), "laws": ["rc", "nttc"], "shape": {"rc": list(shape), "nttc": list(shape)},
+            "gain_sets": {"rc": ["nominal"], "nttc": ["nominal"]}, "levels": ["a", "b", "c"], "seed": 0}
+    ds = mc.MonteCarloResult(tmp_path, {}, metrics, meta).to_xarray()
+    assert ds["rms_tau"].dims == ("law", *mc.AXES, "dof") and list(ds["law"].values) == ["rc", "nttc"]
+    assert float(ds["rms_tau"].sel(law="nttc").mean()) == 1.0 and ds.attrs["laws"] == "rc,nttc"
+    meta["gain_sets"]["nttc"] = ["a", "b"]
+    with pytest.raises(ValueError, match="to_xarray"):
+        mc.MonteCarloResult(tmp_path, {}, metrics, meta).to_xarray()
 
 
 def test_plot_command(baseline, tmp_path):
