@@ -18,6 +18,7 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
+from matplotlib.ticker import SymmetricalLogLocator
 
 #: The paper's zoom windows of Figures 4b-d and 5b-d (x range, m).
 PAPER_ZOOMS = ((-10.0, 40.0), (790.0, 805.0), (225.0, 298.0))
@@ -206,8 +207,10 @@ def trajectory_zooms(run, label: Optional[str] = None, zooms=PAPER_ZOOMS, title:
     _trajectory_axes(ax, s, label, style)
     ax.set_title("(a) whole run")
     for tj, a, b in centre_jumps(s):
-        ax.annotate(f"centre jumps {np.hypot(*(b - a)):.0f} m at t = {tj:g} s (R3)", xy=(b[0], (a[1] + b[1]) / 2),
-                    xytext=(b[0] + 40, (a[1] + b[1]) / 2), fontsize=8, arrowprops=dict(arrowstyle="->", lw=0.7))
+        ylo = min(s.eta0[:, 1].min(), s.eta[:, 1].min())
+        ax.annotate(f"centre jumps {np.hypot(*(b - a)):.0f} m\nat t = {tj:g} s (R3)", xy=(b[0], (a[1] + b[1]) / 2),
+                    xytext=(s.eta0[0, 0], (a[1] + b[1]) / 2 + 0.6 * (ylo - (a[1] + b[1]) / 2)), fontsize=8,
+                    arrowprops=dict(arrowstyle="->", lw=0.7))
     letters = "bcdefg"
     for j, xr in enumerate(zooms):
         z = fig.add_subplot(gs[1, j])
@@ -271,7 +274,7 @@ def yaw(runs, title: Optional[str] = None) -> Figure:
 _COMPONENTS = {0: ("x error δx", "m", 1.0), 1: ("y error δy", "m", 1.0), 2: ("yaw error δψ", "deg", DEG)}
 
 
-def error(runs, component: int, title: Optional[str] = None, band: float = 0.95) -> Figure:
+def error(runs, component: int, title: Optional[str] = None, band: float = 0.95, ylim=None, xlim=None) -> Figure:
     """Figures 7-9: the ``component`` (0 x, 1 y, 2 yaw) of delta_eta for every run on one
     axes, with the region bounds +-R (black dashed) and the 0.95 R boundary band."""
     rs = _runs(runs)
@@ -288,7 +291,9 @@ def error(runs, component: int, title: Optional[str] = None, band: float = 0.95)
             ax.axhspan(sgn * band * R, sgn * R, color="0.85", lw=0,
                        label=f"boundary band [{band:g}R, R]" if sgn > 0 else None)
     lim = 3 * R
-    ax.set_ylim(-lim, lim)
+    ax.set_ylim(*(ylim if ylim is not None else (-lim, lim)))
+    if xlim is not None:
+        ax.set_xlim(*xlim)
     ax.set_xlabel("t [s]")
     ax.set_ylabel(f"{name} [{unit}]")
     ax.grid(True, alpha=0.3)
@@ -335,28 +340,35 @@ def inputs(run, label: Optional[str] = None, title: Optional[str] = None, note: 
     return fig
 
 
-def pose_errors(run, label: Optional[str] = None, title: Optional[str] = None, band: float = 0.95) -> Figure:
-    """Figures 14 and 17: delta x, delta y, the distance |delta p| (the region is a circle)
-    and delta psi, each with its bound and boundary band."""
-    s = series(run)
-    label = label or (s.law or "run").upper()
-    st = _style(label, 0)
-    fig = Figure(figsize=(11, 8.5), layout="constrained")
-    axes = fig.subplots(4, 1, sharex=True)
-    rows = ((s.delta_eta[:, 0], "δx [m]", s.radius, True), (s.delta_eta[:, 1], "δy [m]", s.radius, True),
-            (s.distance, "|δp| [m]", s.radius, False), (s.delta_eta[:, 2] * DEG, "δψ [deg]", s.yaw_bound * DEG, True))
-    for ax, (y, name, R, signed) in zip(axes, rows):
-        ax.plot(s.t, y, label=label, **st)
+def pose_errors(runs, label: Optional[str] = None, title: Optional[str] = None, band: float = 0.95,
+                rows: Sequence[str] = ("dx", "dy", "dp", "dpsi")) -> Figure:
+    """Figures 14 and 17: delta x, delta y, the distance |delta p| (the region is a circle) and
+    delta psi with their bounds, and the boundary band [band R, R] on |delta p| and |delta psi|.
+    ``runs`` is one run or a {label: run} mapping (all on the same axes); ``rows`` picks panels."""
+    rs = _runs(runs) if label is None else {label: series(runs)}
+    first = next(iter(rs.values()))
+    spec = {"dx": ("δx [m]", first.radius, True, False, lambda s: s.delta_eta[:, 0]),
+            "dy": ("δy [m]", first.radius, True, False, lambda s: s.delta_eta[:, 1]),
+            "dp": ("|δp| [m]", first.radius, False, True, lambda s: s.distance),
+            "dpsi": ("δψ [deg]", first.yaw_bound * DEG, True, True, lambda s: s.delta_eta[:, 2] * DEG)}
+    fig = Figure(figsize=(11, 2.1 * len(rows) + 0.5), layout="constrained")
+    axes = fig.subplots(len(rows), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, key in zip(axes, rows):
+        name, R, signed, with_band, get = spec[key]
+        for i, (lab, s) in enumerate(rs.items()):
+            ax.plot(s.t, get(s), label=lab, **_style(lab, i))
         for sgn in ((1, -1) if signed else (1,)):
             ax.axhline(sgn * R, color="k", ls="--", lw=1.0, label="bound R" if sgn > 0 else None)
-            ax.axhspan(sgn * band * R, sgn * R, color="0.85", lw=0, label=f"[{band:g}R, R]" if sgn > 0 else None)
-        lim = (3 if name.startswith("δψ") else 1.5 if not signed else 2) * R
+            if with_band:
+                ax.axhspan(sgn * band * R, sgn * R, color="0.85", lw=0, label=f"[{band:g}R, R]" if sgn > 0 else None)
+        lim = (3 if key == "dpsi" else 1.5 if not signed else 2) * R
         ax.set_ylim(-lim if signed else 0, lim)
         ax.set_ylabel(name)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("t [s]")
-    fig.suptitle(title or f"Pose errors, {label} (axes clipped; the start lies outside)")
+    names = ", ".join(rs)
+    fig.suptitle(title or f"Pose errors, {names} (axes clipped; the start lies outside)")
     return fig
 
 
@@ -418,6 +430,9 @@ def estimates(runs, theta_true=None, title: Optional[str] = None) -> Figure:
         if theta_true is not None:
             ax.axhline(float(np.asarray(theta_true)[j]), color="k", ls=":", lw=1.0, label="true value")
         ax.set_yscale("symlog", linthresh=1.0)
+        lo, hi = ax.get_ylim()
+        if max(abs(lo), abs(hi)) > 1e4:  # at most ~8 labelled decades
+            ax.yaxis.set_major_locator(SymmetricalLogLocator(base=100.0, linthresh=1.0))
         ax.set_ylabel(f"θ̂ {THETA_LABELS[j]}")
         ax.grid(True, alpha=0.3)
         if j == 0:

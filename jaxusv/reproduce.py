@@ -29,6 +29,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +66,8 @@ SCENARIOS = {
               "controller": {"law": "nttc"},
               "waves": {"enabled": True, "sigma": 0.5, "lambda": 0.1, "omega0": 0.8, "intensity": 1.0}},
 }
+#: Everything computed, pickled so reports can be regenerated (``--rewrite``) without simulating.
+CACHE = "tasks.pkl"
 #: Settled windows for the segment statistics (s): calm line part, calm curved part, waves.
 SEGMENTS = {"calm_line": (50.0, 200.0), "calm_curve": (300.0, math.inf), "waves": (50.0, math.inf)}
 
@@ -83,7 +86,7 @@ class Size:
 
 
 FULL = Size("full", 2000.0, 200.0, 1024, 64, 4, 64)
-QUICK = Size("quick", 400.0, 100.0, 8, 4, 2, 8)
+QUICK = Size("quick", 400.0, 100.0, 8, 8, 2, 8)
 
 
 def scenario(name: str, law: str = "nttc", mode: str = "continuous", size: Size = FULL, seed: int = 0,
@@ -202,6 +205,8 @@ def segment_stats(s: plots.Series, t0: float, t1: float, band: float = 0.95) -> 
         mean_dp_over_R=float(dp.mean() / R), mean_abs_dpsi_over_Ryaw=float(dpsi.mean() / Ry),
         mean_abs_delta=np.abs(d).mean(axis=0).tolist(), max_abs_delta=np.abs(d).max(axis=0).tolist(),
         nu_total_variation=(np.abs(np.diff(s.nu[m], axis=0)).sum(axis=0) / (s.t[m][-1] - s.t[m][0])).tolist(),
+        tau_total_variation=(np.abs(np.diff(s.tau[m], axis=0)).sum(axis=0) / (s.t[m][-1] - s.t[m][0])).tolist(),
+        rms_tau=np.sqrt((s.tau[m] ** 2).mean(axis=0)).tolist(),
     )
     return out
 
@@ -237,34 +242,48 @@ def _study_task(law: str, mode: str, size: Size, seed: int) -> dict:
     return study(scenario("waves", law, mode, size=size, seed=seed), levels=size.levels)
 
 
-def _mc_task(mode: str, size: Size, seed: int, out_dir: Path) -> dict:
-    """Both laws over ``size.mc_seeds`` wave seeds: {law: {metric: (S, ...)}} plus the engine used."""
-    base = scenario("waves", "nttc", mode, size=size, seed=seed)
+def _montecarlo(base: Config, laws, n_seeds: int, seed: int, lane: int, out_dir: Path) -> tuple:
+    """({law: {metric: (n_seeds, ...)}}, engine name, timing) over wave seeds 0..n_seeds-1.
+
+    Uses :func:`jaxusv.montecarlo.run` (its compiled kernel is shared by every config
+    that differs in numbers only); falls back to :func:`batch_metrics`."""
     try:
         from . import montecarlo
     except ImportError:  # pragma: no cover - the Monte Carlo module is part of the package
         montecarlo = None
     if montecarlo is not None and hasattr(montecarlo, "run"):
         raw = {**copy.deepcopy(dict(base.raw)),
-               "montecarlo": {"seeds": size.mc_seeds, "seed": seed, "laws": list(LAWS), "lane": size.lane,
-                              "chunk_size": max(size.lane, 1024)}}
+               "montecarlo": {"seeds": n_seeds, "seed": seed, "laws": list(laws), "lane": lane,
+                              "chunk_size": max(lane, 1024)}}
         res = montecarlo.run(Config.from_dict(raw), out_dir, force=True, quiet=True)
-        metrics = {law: {k: v.reshape(-1, *v.shape[4:]) for k, v in res.metrics[law].items()} for law in LAWS}
-        return {"engine": "jaxusv.montecarlo.run", "dir": str(out_dir), "metrics": metrics,
-                "timing": res.summary.get("timing", {})}
+        metrics = {law: {k: v.reshape(-1, *v.shape[4:]) for k, v in res.metrics[law].items()} for law in laws}
+        return metrics, "jaxusv.montecarlo.run", res.summary.get("timing", {})
     metrics = {}
-    for law in LAWS:
-        m = batch_metrics([base.updated({"controller.law": law})], range(size.mc_seeds), seed, size.lane)
+    for law in laws:
+        m = batch_metrics([base.updated({"controller.law": law})], range(n_seeds), seed, lane)
         metrics[law] = {k: v[0] for k, v in m.items()}
-    return {"engine": "jaxusv.batch.run_batch (keys_for(seed, range(n)))", "dir": None, "metrics": metrics}
+    return metrics, "jaxusv.batch.run_batch with keys_for(seed, range(n))", {}
 
 
-def _sensitivity_task(law: str, mode: str, size: Size, seed: int) -> dict:
-    base = scenario("waves", law, mode, size=size, seed=seed)
-    alts = [a for a in alternatives(base) if "waves" in a.scenarios and law in a.laws]
-    cfgs = [base.updated(a.changes) if a.changes else base for a in alts]
-    m = batch_metrics(cfgs, range(size.sensitivity_seeds), seed, size.lane)
-    return {a.key: {k: v[i] for k, v in m.items()} for i, a in enumerate(alts)}
+def _mc_task(mode: str, size: Size, seed: int, runs: Path) -> dict:
+    """Table 2's Monte Carlo for one controller mode (both laws), then every waves
+    alternative of the sensitivity table over the first ``size.sensitivity_seeds`` seas."""
+    base = scenario("waves", "nttc", mode, size=size, seed=seed)
+    metrics, engine, timing = _montecarlo(base, LAWS, size.mc_seeds, seed, size.lane, runs / f"mc_{mode}")
+    sens = {law: {} for law in LAWS}
+    for alt in alternatives(base):
+        if "waves" not in alt.scenarios:
+            continue
+        if alt.key == "baseline" and size.sensitivity_seeds <= size.mc_seeds:
+            m = {law: {k: v[:size.sensitivity_seeds] for k, v in metrics[law].items()} for law in LAWS}
+        else:
+            cfg = base.updated(alt.changes) if alt.changes else base
+            m, _, _ = _montecarlo(cfg, alt.laws, size.sensitivity_seeds, seed, size.lane,
+                                  runs / "sensitivity" / f"{mode}_{alt.key}")
+        for law in alt.laws:
+            sens[law][alt.key] = m[law]
+    return {"engine": engine, "dir": str(runs / f"mc_{mode}") if engine.startswith("jaxusv.montecarlo") else None,
+            "metrics": metrics, "timing": timing, "sensitivity": sens}
 
 
 def _segments(s: plots.Series, scen: str) -> dict:
@@ -340,6 +359,7 @@ def table2(studies: dict, mcs: dict, size: Size) -> dict:
             entry["laws"][law] = {
                 "single_seed": np.asarray(st["levels"][0]["rms_tau"]).tolist(),
                 "single_seed_tv": np.asarray(st["levels"][0]["tau_total_variation"]).tolist(),
+                "mc_seed0_rms_tau": np.asarray(m["rms_tau"][0]).tolist(),
                 "mc_rms_tau": mean_ci(m["rms_tau"][ok]),
                 "mc_tv": mean_ci(m["tau_total_variation"][ok]),
                 "mc_in_region_fraction": mean_ci(m["in_region_fraction"][ok]),
@@ -410,7 +430,11 @@ def table2_md(t2: dict, cfg: Config) -> str:
             d = e["laws"][law]
             L.append(f"| {MODE_LABEL[mode]} | {law.upper()} | {_pm(d['mc_in_region_fraction'])} | "
                      f"{_pm(d['mc_boundary_fraction'])} | " + " | ".join(_pm(d["mc_tv"], i, 1) for i in range(3)) + " |")
-    L += ["", f"Monte Carlo engine: {', '.join(sorted({e['engine'] for e in t2['modes'].values()}))}.", ""]
+    dev = max(abs(a / b - 1) for e in t2["modes"].values() for d in e["laws"].values()
+              for a, b in zip(d["mc_seed0_rms_tau"], d["single_seed"]))
+    L += ["", f"Monte Carlo engine: {', '.join(sorted({e['engine'] for e in t2['modes'].values()}))}. Its trajectory 0 "
+          f"has the single run's sea but runs vmapped; the saturated law amplifies last-bit differences, so its RMS "
+          f"differs from the single run's by up to {100 * dev:.2f} % (docs/ARCHITECTURE.md, lane width).", ""]
     return "\n".join(L)
 
 
@@ -506,17 +530,20 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config) -> str:
 
 def _which_matters(sj: dict, alts: dict) -> list:
     lines = []
-    mode = "sampled" if "sampled" in sj["waves"] else next(iter(sj["waves"]))
     for key, alt in alts.items():
         if key == "baseline":
             continue
         parts = []
         if "waves" in alt.scenarios:
             for law in alt.laws:
-                r, b = sj["waves"][mode][law][key], sj["waves"][mode][law]["baseline"]
-                rel = max(abs(r["rms_tau"]["mean"][i] / b["rms_tau"]["mean"][i] - 1) for i in range(3))
-                din = r["in_region_fraction"]["mean"] - b["in_region_fraction"]["mean"]
-                parts.append(f"{law.upper()} Table 2 RMS moves ≤ {100 * rel:.1f} %, in-region fraction {din:+.2f}")
+                rel, din = [], []
+                for mode in sj["waves"]:
+                    r, b = sj["waves"][mode][law][key], sj["waves"][mode][law]["baseline"]
+                    rel.append(max(abs(r["rms_tau"]["mean"][i] / b["rms_tau"]["mean"][i] - 1) for i in range(3)))
+                    din.append(r["in_region_fraction"]["mean"] - b["in_region_fraction"]["mean"])
+                parts.append(f"waves {law.upper()}: Table 2 RMS moves by up to "
+                             + " / ".join(f"{100 * x:.1f} %" for x in rel)
+                             + " (continuous / sampled), in-region fraction " + " / ".join(f"{x:+.2f}" for x in din))
         if "calm" in alt.scenarios:
             for law in alt.laws:
                 r, b = sj["calm"][law].get(key), sj["calm"][law]["baseline"]
@@ -524,8 +551,8 @@ def _which_matters(sj: dict, alts: dict) -> list:
                     continue
                 rel = max(abs(r["metrics"]["rms_tau"][i] / b["metrics"]["rms_tau"][i] - 1) for i in range(3))
                 din = r["metrics"]["in_region_fraction"] - b["metrics"]["in_region_fraction"]
-                parts.append(f"calm {law.upper()} RMS moves ≤ {100 * rel:.1f} %, in-region fraction {din:+.2f}")
-        lines.append(f"{alt.rchoice} ({alt.label}): " + "; ".join(parts) + (f" [{mode} mode for waves]" if "waves" in alt.scenarios else ""))
+                parts.append(f"calm {law.upper()}: RMS moves by up to {100 * rel:.1f} %, in-region fraction {din:+.2f}")
+        lines.append(f"{alt.rchoice} ({alt.label}): " + "; ".join(parts))
     return lines
 
 
@@ -575,7 +602,8 @@ def build_claims(calm: dict, waves: dict, t2: dict, sj: dict) -> list:
          _seg_line("waves seed 0, RC", wseg["rc"])] + mc_region("rc"),
         _verdict(ok),
         "Inside the region RC has no position feedback (Ξ_e = 0): the ship keeps the offset with which it entered, "
-        "which is the boundary, and any steady residual force drifts it back onto the boundary.")
+        "which is the boundary, and any steady residual force drifts it back onto the boundary. On the curved part "
+        "both laws leave the region near every crest of the sinusoid (the exits above) and come back.")
 
     # C2: NTTC converges into the region rather than onto the boundary.
     nt = [cseg["nttc"]["calm_line"], wseg["nttc"]]
@@ -609,7 +637,7 @@ def build_claims(calm: dict, waves: dict, t2: dict, sj: dict) -> list:
         "them at times (e.g. 300-400 s).", "6, 9", ev, _verdict(ok),
         "Both laws end on a yaw bound on the straight line: LOS guidance points the bow at the centre while the "
         "ship sits off-centre, so it crabs, and the residual yaw moment (imperfect feed-forward, θ̂ far from θ, "
-        "see M3) can only be balanced by the yaw potential, i.e. at the bound.")
+        "see M2) can only be balanced by the yaw potential, i.e. at the bound.")
 
     # C4: x errors within [-2, 2].
     mx = {law: cseg[law]["calm_line"].get("max_abs_delta", [math.nan])[0] for law in LAWS}
@@ -641,12 +669,15 @@ def build_claims(calm: dict, waves: dict, t2: dict, sj: dict) -> list:
 
     # C6: calm inputs smoother under NTTC.
     tv = {law: np.asarray(calm[law]["result"].metrics["tau_total_variation"][0]) for law in LAWS}
-    ok = bool(np.all(tv["nttc"] < tv["rc"]))
+    lower = tv["nttc"] < tv["rc"]
     add("C6", "Calm: NTTC's inputs chatter less (change less often) than RC's.", "11, 12",
         [f"total variation per second (continuous, dt 5 ms, whole run): RC {_vec(tv['rc'], '{:.1f}')}, "
-         f"NTTC {_vec(tv['nttc'], '{:.1f}')}",
+         f"NTTC {_vec(tv['nttc'], '{:.1f}')} (NTTC lower in {int(lower.sum())}/3)",
          f"RMS: RC {_vec(calm['rc']['result'].metrics['rms_tau'][0], '{:.2f}')}, "
-         f"NTTC {_vec(calm['nttc']['result'].metrics['rms_tau'][0], '{:.2f}')}"], _verdict(ok))
+         f"NTTC {_vec(calm['nttc']['result'].metrics['rms_tau'][0], '{:.2f}')}"],
+        _verdict(bool(lower.all()), partly=bool(lower.any())),
+        "A single run: the saturated switching while outside the region (and the relay-like sway input of M2) "
+        "dominates both laws' total variation.")
 
     # C7: waves, RC moves in and out frequently.
     ex = {law: wseg[law].get("exits") for law in LAWS}
@@ -669,9 +700,18 @@ def build_claims(calm: dict, waves: dict, t2: dict, sj: dict) -> list:
             lower = [h < 0 for h in p[q]["high"]]
             higher = [lo > 0 for lo in p[q]["low"]]
             oks.append(all(lower))
-            ev.append(f"{MODE_LABEL[mode]}: NTTC − RC = " + ", ".join(_pm(p[q], i) for i in range(3))
+            ev.append(f"whole run, {MODE_LABEL[mode]}: NTTC − RC = " + ", ".join(_pm(p[q], i) for i in range(3))
                       + f" (paired over {p['n']} seeds); significantly lower in {sum(lower)}/3, higher in {sum(higher)}/3")
-        add(cid, claim, figs, ev, _verdict(all(oks), partly=any(oks)))
+        settled = [wseg[law].get(q) for law in LAWS]
+        late_lower = None
+        if all(v is not None for v in settled):
+            late_lower = [a < b for a, b in zip(settled[1], settled[0])]
+            ev.append(f"after the approach (seed 0, t {wseg['rc']['t0']:g}-{wseg['rc']['t1']:g} s, recorded samples every "
+                      f"{ws['rc'].t[1] - ws['rc'].t[0]:g} s, continuous): RC {_vec(settled[0], '{:.3g}')}, "
+                      f"NTTC {_vec(settled[1], '{:.3g}')}; NTTC lower in {sum(late_lower)}/3")
+        note = ("The whole-run values are dominated by the saturated, switching approach of the first ~20 s, which is "
+                "nearly the same for both laws; the settled window isolates the tracking phase.")
+        add(cid, claim, figs, ev, _verdict(all(oks), partly=any(oks) or bool(late_lower and any(late_lower))), note)
 
     # C10: Table 2 magnitudes.
     ev = []
@@ -738,29 +778,61 @@ def mechanisms(calm: dict, waves: dict, sj: dict, cfg_w: Config) -> list:
                          "r v_re ≠ 0, even deep inside the region (Figures 11-12)."),
                 "evidence": [f"true θ = {_vec(true)}"] + [
                     f"{law.upper()} calm: θ̂(10 s) = {_vec(a)}; θ̂({tf:g} s) = {_vec(b)}" for law, (a, b, tf) in th.items()]})
+    ks3 = float(ctl.ks_resolved(reg)[2])
     out.append({"id": "M3", "title": "Yaw rests on a bound on the straight line",
                 "text": ("Inside the yaw band RC has no yaw feedback and NTTC's switching term pushes outwards; "
                          "LOS guidance makes the off-centre ship crab, and the remaining yaw-moment mismatch drives "
                          "δψ to the bound where the yaw potential (k_p3 = 400) balances it: |δψ| ends within a "
-                         "fraction of a per cent of R_yaw (slightly outside for NTTC, because its switching term "
-                         "adds an outward push)."),
-                "evidence": [f"waves seed 0 final δψ: RC {math.degrees(waves['rc']['result'].metrics['final_delta_eta'][0][2]):.3f}°, "
-                             f"NTTC {math.degrees(waves['nttc']['result'].metrics['final_delta_eta'][0][2]):.3f}° "
-                             f"(R_yaw = {math.degrees(reg.yaw_bound):.3f}°)"]})
+                         "fraction of a per cent of R_yaw. For NTTC the switching term pushes outwards up to "
+                         "R_yaw − σ_3 and inwards beyond, but between R_yaw − σ_3 and R_yaw its inward moment is "
+                         "tiny (at most exp(K_s3 R_yaw) − 1 − ω_3), smaller than the residual, so δψ ends on, in fact "
+                         "a hair outside, −R_yaw."),
+                "evidence": [f"waves seed 0 final δψ: RC {math.degrees(waves['rc']['result'].metrics['final_delta_eta'][0][2]):.4f}°, "
+                             f"NTTC {math.degrees(waves['nttc']['result'].metrics['final_delta_eta'][0][2]):.4f}° "
+                             f"(R_yaw = {math.degrees(reg.yaw_bound):.4f}°)",
+                             f"NTTC's largest inward switching yaw moment inside the band: exp(K_s3 R_yaw) − 1 − ω_3 = "
+                             f"{math.expm1(ks3 * reg.yaw_bound) - ctl.omega[2]:.4f} N m (K_s3 = {ks3:.4g} 1/rad)"]})
+    m_ii = np.asarray(_m_diag(cfg_w))
+    T = float(MODES["sampled"]["controller.period"])
+    pole = 1.0 - np.asarray(ctl.beta) * T / m_ii
+    tvs = _tv_table(sj)
+    out.append({"id": "M5", "title": "At 200 Hz the sampled velocity loops ring at the Nyquist frequency",
+                "text": ("With the law held over T = 5 ms, the velocity loop m_ii r_e' = −β_i r_e becomes "
+                         "r_e[k+1] = (1 − β_i T / m_ii) r_e[k]. For yaw, 1 − β_3 T / m_33 is close to −1 (R13 only "
+                         "requires β_i T / m_ii < 2): every kick (a wave impulse, the yaw potential switching on at "
+                         "the bound, NTTC's sgn term) rings with alternating sign every sample, decaying slowly. "
+                         "The sampled controller's τ_r RMS and total variation are dominated by this ringing, not by "
+                         "the waves: they converge in dt (table2.md) but are not comparable to the paper's "
+                         "continuous-time Table 2."),
+                "evidence": [f"discrete velocity-loop poles 1 − β_i T / m_ii (u, v, r): {_vec(pole, '{:.3f}')}"]
+                + [f"waves baseline, {MODE_LABEL[mode]}: total variation of τ_r RC {tvs[mode]['rc']:.0f}, "
+                   f"NTTC {tvs[mode]['nttc']:.0f} N m/s" for mode in tvs]})
     out.append({"id": "M4", "title": "The printed trajectory jumps at t = 200 s (R3)",
                 "text": ("y0 = K_r sin(w(t − 80)) jumps from 0 to 93 m at t = 200 s, so both laws leave the region "
                          "for ~70 s in the calm scenario (Figures 4-9). With phase_time = 200 (sensitivity.md, R3) "
                          "y0 is continuous, but ψ0 still jumps from the LOS angle to the tangent angle (68°)."),
                 "evidence": [f"calm whole-run in-region fraction: RC {calm['rc']['result'].metrics['in_region_fraction'][0]:.3f}, "
                              f"NTTC {calm['nttc']['result'].metrics['in_region_fraction'][0]:.3f}"]})
-    return out
+    return sorted(out, key=lambda m: m["id"])
+
+
+def _m_diag(cfg: Config):
+    v = cfg.vessel.params()
+    return (v.m - v.Xudot, v.m - v.Yvdot, v.Iz - v.Nrdot)
+
+
+def _tv_table(sj: dict) -> dict:
+    """{mode: {law: mean total variation of tau_r}} of the waves baseline rows."""
+    return {mode: {law: laws[law]["baseline"]["tv"]["mean"][2] for law in LAWS} for mode, laws in sj["waves"].items()}
 
 
 def claims_md(claims: list, mech: list, size: Size) -> str:
     L = ["# The paper's claims, measured", "",
          "Each claim of Section 4 (SPEC §8) with the evidence this reproduction measures and a verdict. Calm = SPEC §3 "
-         "(2000 s, line then sinusoid, no waves), single run; waves = SPEC §6 (200 s line), seed 0 and the Monte Carlo "
-         "of table2.md. Boundary band: |δp| ∈ [0.95, 1] R_p or |δψ| ∈ [0.95, 1] R_yaw among in-region samples.", ""]
+         f"({size.calm_t_final:g} s, line then sinusoid, no waves), single run, continuous law, dt = 5 ms; waves = "
+         f"SPEC §6 ({size.waves_t_final:g} s line), seed 0 and the Monte Carlo of table2.md. Boundary band: "
+         "|δp| ∈ [0.95, 1] R_p or |δψ| ∈ [0.95, 1] R_yaw among in-region samples; segment statistics use the "
+         "recorded samples.", ""]
     if size.name != "full":
         L += ["**Quick run: short horizons and few seeds; verdicts may differ from the full run.**", ""]
     L += ["| claim | paper figures | verdict |", "|---|---|---|"]
@@ -802,8 +874,11 @@ FIGURES = {
     "fig18_waves_nttc_inputs.png": "Figure 18: NTTC under waves: inputs.",
     "extra_waves_relative_position.png": "Extra: δy against δx under waves (t ≥ 30 s) for RC, NTTC and NTTC with "
                                          "2 × K_s, with the circle and NTTC's switching boxes ln(1+ω)/K_s (claims M1).",
-    "extra_waves_yaw_error.png": "Extra: yaw error δψ under waves, RC and NTTC (both rest on −R_yaw; claims M3).",
+    "extra_waves_yaw_error.png": "Extra: yaw error δψ under waves, RC and NTTC, zoomed on −R_yaw where both rest "
+                                 "(NTTC just outside; claims M3).",
     "extra_calm_estimates.png": "Extra: the adaptive estimates θ̂(t) in the calm scenario against the true values (claims M2).",
+    "extra_calm_distance.png": "Extra: distance |δp| from the region centre and |δψ| against their bounds and the 0.95 "
+                               "boundary band, RC and NTTC, calm.",
 }
 GALLERY = ("fig05_calm_nttc_trajectory.png", "fig09_calm_error_yaw.png", "fig17_waves_nttc_errors.png",
            "extra_waves_relative_position.png")
@@ -839,7 +914,11 @@ def make_figures(calm: dict, waves: dict, out: Path, dpi: int = 110, only=None) 
         "fig17_waves_nttc_errors.png": lambda: plots.pose_errors(wn, "NTTC", "Figure 17 analogue: NTTC pose errors under waves"),
         "fig18_waves_nttc_inputs.png": lambda: plots.inputs(wn, "NTTC", "Figure 18 analogue: NTTC inputs under waves", _input_note(wn)),
         "extra_waves_relative_position.png": lambda: _relative_figure(waves),
-        "extra_waves_yaw_error.png": lambda: plots.error({"RC": wr, "NTTC": wn}, 2, title="Yaw error under waves (seed 0)"),
+        "extra_waves_yaw_error.png": lambda: plots.error(
+            {"RC": wr, "NTTC": wn}, 2, ylim=(-5.25, -4.25), xlim=(20.0, wr.config.simulation.t_final),
+            title="Yaw error under waves (seed 0), zoom on the lower bound −R_yaw"),
+        "extra_calm_distance.png": lambda: plots.pose_errors(both_c, rows=("dp", "dpsi"),
+                                                             title="Calm: distance from the centre and yaw error"),
         "extra_calm_estimates.png": lambda: plots.estimates(both_c, np.asarray(theta_true(cr.config.vessel.params())),
                                                             "Adaptive estimates θ̂ (calm), true values dotted"),
     }
@@ -878,7 +957,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
     """Run everything into directory ``out`` and return the summary (also in reproduce.json)."""
     t_start = time.perf_counter()
     out = io.prepare_dir(out, force)
-    figdir, runs = out / "figures", out / "runs"
+    runs = out / "runs"
     runs.mkdir(exist_ok=True)
     jobs = jobs or min(2, os.cpu_count() or 1)
     log(f"jaxusv reproduce ({size.name}): calm {size.calm_t_final:g} s, waves {size.waves_t_final:g} s, "
@@ -886,10 +965,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
         f"{jobs} worker thread(s) -> {out}")
     tasks = {}
     for mode in MODES:  # longest first
-        tasks[f"montecarlo {mode}"] = (lambda m=mode: _mc_task(m, size, seed, runs / f"mc_{m}"))
-    for mode in MODES:
-        for law in LAWS:
-            tasks[f"sensitivity {law} {mode}"] = (lambda l=law, m=mode: _sensitivity_task(l, m, size, seed))
+        tasks[f"montecarlo {mode}"] = (lambda m=mode: _mc_task(m, size, seed, runs))
     for law in LAWS:
         tasks[f"calm {law}"] = (lambda l=law: _calm_task(l, size, seed))
         tasks[f"waves {law}"] = (lambda l=law: _waves_task(l, size, seed))
@@ -898,12 +974,42 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
             tasks[f"study {law} {mode}"] = (lambda l=law, m=mode: _study_task(l, m, size, seed))
     r = _run_tasks(tasks, jobs, log)
     t_compute = time.perf_counter() - t_start
+    with open(runs / CACHE, "wb") as f:
+        pickle.dump({"size": size, "seed": seed, "results": r}, f)
+    return write_reports(out, r, size, seed, jobs=jobs, log=log, gallery=gallery,
+                         timing={"compute_time_s": t_compute, "t_start": t_start})
 
+
+def rewrite(out, log: Callable = print, gallery: Optional[Path] = None) -> dict:
+    """Regenerate figures and reports from ``out/runs/tasks.pkl`` (no simulation)."""
+    out = Path(out)
+    try:
+        with open(out / "runs" / CACHE, "rb") as f:
+            cache = pickle.load(f)
+    except FileNotFoundError:
+        raise io.OutputError(f"{out}: no runs/{CACHE}; run `jaxusv reproduce --out {out}` first") from None
+    timing = {"t_start": time.perf_counter(), "rewritten": True}
+    try:
+        old = json.loads((out / "reproduce.json").read_text())
+        timing.update(original_wall_time_s=old.get("original_wall_time_s", old.get("wall_time_s")),
+                      compute_time_s=old.get("compute_time_s"), jobs=old.get("jobs"))
+    except (FileNotFoundError, json.JSONDecodeError):
+        pass
+    return write_reports(out, cache["results"], cache["size"], cache["seed"], log=log, gallery=gallery, timing=timing)
+
+
+def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[int] = None, log: Callable = print,
+                  gallery: Optional[Path] = None, timing: Optional[dict] = None) -> dict:
+    """Figures, tables, claims, sensitivity and the index from the computed results ``r``."""
+    timing = dict(timing or {})
+    t_start = timing.pop("t_start", time.perf_counter())
+    jobs = timing.pop("jobs", None) or jobs
+    figdir, runs = out / "figures", out / "runs"
     calm = {law: r[f"calm {law}"] for law in LAWS}
     waves = {law: r[f"waves {law}"] for law in LAWS}
     studies = {(law, mode): r[f"study {law} {mode}"] for law in LAWS for mode in MODES}
     mcs = {mode: r[f"montecarlo {mode}"] for mode in MODES}
-    sens = {(law, mode): r[f"sensitivity {law} {mode}"] for law in LAWS for mode in MODES}
+    sens = {(law, mode): mcs[mode]["sensitivity"][law] for law in LAWS for mode in MODES}
 
     for name, group in (("calm", calm), ("waves", waves)):
         for law in LAWS:
@@ -919,7 +1025,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
             figures += mc_plots.plot_dir(mc["dir"], figdir / f"mc_{mode}")
     if gallery is not None:
         Path(gallery).mkdir(parents=True, exist_ok=True)
-        make_figures(calm, waves, Path(gallery), dpi=55, only=GALLERY)
+        make_figures(calm, waves, Path(gallery), dpi=70, only=GALLERY)
 
     cfg_w = scenario("waves", size=size, seed=seed)
     t2 = table2(studies, mcs, size)
@@ -934,7 +1040,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
     (out / "claims.md").write_text(claims_md(cl, mech, size))
 
     summary = {"kind": "reproduce", "size": dataclasses.asdict(size), "seed": seed, "jobs": jobs,
-               "wall_time_s": time.perf_counter() - t_start, "compute_time_s": t_compute,
+               "wall_time_s": time.perf_counter() - t_start, **timing,
                "montecarlo_engine": {m: mc["engine"] for m, mc in mcs.items()},
                "verdicts": {c["id"]: c["verdict"] for c in cl},
                "figures": [str(p.relative_to(out)) for p in figures],
@@ -947,8 +1053,9 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
 
 
 def _index_md(summary: dict, figures: list, out: Path) -> str:
+    wall = summary.get("original_wall_time_s") or summary["wall_time_s"]
     L = [f"# jaxusv reproduce ({summary['size']['name']})", "",
-         f"Wall time {summary['wall_time_s']:.0f} s on {summary['provenance']['device']} "
+         f"Wall time {wall:.0f} s on {summary['provenance']['device']} "
          f"({summary['provenance']['cpu_count']} CPUs, {summary['jobs']} worker threads), jax {summary['provenance']['jax']}.", "",
          "- [table2.md](table2.md): Table 2 of the paper next to this reproduction",
          "- [claims.md](claims.md): the paper's claims with evidence and verdicts",
@@ -978,6 +1085,8 @@ def _arguments(p, common) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0, as sweeps/paper_waves.toml)")
     p.add_argument("--jobs", type=int, help="worker threads (default min(2, CPUs))")
     p.add_argument("--gallery", metavar="DIR", help="also write the README gallery figures, small, into DIR (e.g. docs)")
+    p.add_argument("--rewrite", action="store_true",
+                   help=f"only regenerate figures and reports of --out from its runs/{CACHE} (no simulation)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -1005,6 +1114,9 @@ def cmd_reproduce(args) -> int:
                 and size.sensitivity_seeds == FULL.sensitivity_seeds:
             size = dataclasses.replace(size, name="full")
     log = (lambda *a, **k: None) if args.quiet else (lambda msg: print(msg, flush=True))
+    if args.rewrite:
+        rewrite(args.out, log=log, gallery=Path(args.gallery) if args.gallery else None)
+        return 0
     run(args.out, size, seed=args.seed, jobs=args.jobs, force=args.force, log=log,
         gallery=Path(args.gallery) if args.gallery else None)
     return 0

@@ -1,0 +1,146 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 01 — Reproducing the paper's Section 4
+#
+# The two scenarios of the paper (SPEC §3 calm: a 2000 s line-then-sinusoid region trajectory; SPEC §6
+# waves: a 200 s straight line under second-order waves), run with the RC and NTTC laws through the public
+# API (`jaxusv.simulate`, `jaxusv.plots`, the scenario definitions of `jaxusv.reproduce`).  The figures are
+# analogues of the paper's Figures 4–18; `jaxusv reproduce --out DIR` writes all of them plus Table 2 with a
+# Monte Carlo, the claims and the sensitivity study.
+#
+# **Size parameter**: `JAXUSV_NB_SIZE=small` (CI) shortens the horizons; the default `full` uses the paper's.
+
+# %%
+import io
+import math
+import os
+
+import numpy as np
+from IPython.display import Image, Markdown, display
+
+import jaxusv
+from jaxusv import plots, reproduce
+from jaxusv.vessel import theta_true
+
+SIZE = os.environ.get("JAXUSV_NB_SIZE", "full")
+size = reproduce.FULL if SIZE == "full" else reproduce.Size("small", 260.0, 40.0, 4, 4, 1, 4)
+print(f"size = {SIZE}: calm {size.calm_t_final:g} s, waves {size.waves_t_final:g} s")
+
+
+def show(fig, dpi=80):
+    """Display a matplotlib Figure (jaxusv.plots builds them without pyplot)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    display(Image(buf.getvalue()))
+
+
+# %% [markdown]
+# ## Calm scenario (Figures 4–12)
+#
+# `reproduce.scenario` returns the validated `Config` (identical to `sweeps/paper_calm.toml` but for a finer
+# recording interval).  Each run takes a few seconds after compilation.
+
+# %%
+calm = {law: jaxusv.simulate(reproduce.scenario("calm", law, size=size)) for law in ("rc", "nttc")}
+for law, res in calm.items():
+    m = res.metrics
+    print(f"{law.upper():4s} RMS tau = {np.round(m['rms_tau'][0], 3)}, in-region fraction "
+          f"{m['in_region_fraction'][0]:.3f}, wall {res.wall_time_s:.1f} s")
+
+# %%
+show(plots.trajectory_zooms(calm["rc"], "RC", title="Figure 4 analogue: RC, calm"))
+
+# %%
+show(plots.trajectory_zooms(calm["nttc"], "NTTC", title="Figure 5 analogue: NTTC, calm"))
+
+# %% [markdown]
+# The centre of the region jumps by 93 m at t = 200 s: the paper prints `y0 = K_r sin(w (t - 80))` for
+# t > 200 s (SPEC R3).  Both laws leave the region and come back on the curve.
+
+# %%
+both = {"RC": calm["rc"], "NTTC": calm["nttc"]}
+show(plots.yaw(both, title="Figure 6 analogue: yaw and desired-yaw band"))
+for c in range(3):
+    show(plots.error(both, c, title=f"Figure {7 + c} analogue"))
+
+# %%
+show(plots.velocities(both, title="Figure 10 analogue"))
+show(plots.inputs(calm["rc"], "RC", "Figure 11 analogue: RC inputs"))
+show(plots.inputs(calm["nttc"], "NTTC", "Figure 12 analogue: NTTC inputs"))
+
+# %% [markdown]
+# ### Where does the ship sit inside the region?
+#
+# `reproduce.segment_stats` counts, on the recorded samples of a time window, how often the ship is inside
+# and how often it is in the boundary band (|δp| ≥ 0.95 R_p or |δψ| ≥ 0.95 R_yaw).
+
+# %%
+rows = ["| law | window | inside | boundary band | mean \\|δp\\|/R_p | mean \\|δψ\\|/R_yaw |", "|---|---|---|---|---|---|"]
+for law, res in calm.items():
+    s = plots.series(res)
+    for name, (t0, t1) in (("line", (50.0, 200.0)), ("curve", (300.0, math.inf))):
+        st = reproduce.segment_stats(s, t0, t1)
+        if "inside" in st:
+            rows.append(f"| {law.upper()} | {name} | {st['inside']:.2f} | {st['boundary']:.2f} | "
+                        f"{st['mean_dp_over_R']:.2f} | {st['mean_abs_dpsi_over_Ryaw']:.2f} |")
+display(Markdown("\n".join(rows)))
+
+# %% [markdown]
+# ## Waves (Figures 13–18, Table 2)
+
+# %%
+waves = {law: jaxusv.simulate(reproduce.scenario("waves", law, size=size)) for law in ("rc", "nttc")}
+for law, res in waves.items():
+    show(plots.trajectory_snapshots(res, law.upper()))
+    show(plots.pose_errors(res, law.upper()))
+    show(plots.inputs(res, law.upper()))
+
+# %%
+rows = ["| law | source | τu [N] | τv [N] | τr [N m] |", "|---|---|---|---|---|"]
+for law, res in waves.items():
+    rows.append(f"| {law.upper()} | paper | " + " | ".join(f"{x:.2f}" for x in reproduce.PAPER_TABLE2[law]) + " |")
+    rows.append(f"| {law.upper()} | this run (seed 0, {size.waves_t_final:g} s) | "
+                + " | ".join(f"{x:.2f}" for x in res.metrics["rms_tau"][0]) + " |")
+display(Markdown("\n".join(rows)))
+
+# %% [markdown]
+# ## Why NTTC does not sit inside: the switching term's equilibrium
+#
+# NTTC's switching term `-Jᵀ (exp(|K_s δη|) - 1 - ω) sgn(δη)` pushes each component of δη *away* from zero
+# while `|δη_i| < ln(1 + ω_i) / K_si` and towards it beyond.  With `K_s` at its lower bound (SPEC R7) that
+# point is `R_i - σ_i = 1.9 m` per position component, and the corner (1.9, 1.9) lies outside the 2 m
+# circle.  Doubling `K_s` moves the corner to (0.95, 0.95), inside.
+
+# %%
+base = reproduce.scenario("waves", "nttc", size=size)
+kb = base.controller.ks_bound(base.region)
+ks2 = jaxusv.simulate(base, changes={"controller.ks": [2 * k for k in kb]})
+runs = {"RC": waves["rc"], "NTTC": waves["nttc"], "NTTC 2×K_s": ks2}
+boxes = {"NTTC": tuple(math.log1p(0.5) / k for k in kb[:2]), "NTTC 2×K_s": tuple(math.log1p(0.5) / (2 * k) for k in kb[:2])}
+show(plots.relative_position(runs, boxes, t_from=min(30.0, size.waves_t_final / 2)), dpi=70)
+for label, r in runs.items():
+    d = r.metrics["final_delta_eta"][0]
+    print(f"{label:11s} final |δx|, |δy| = {abs(d[0]):.3f}, {abs(d[1]):.3f} m; in-region fraction "
+          f"{r.metrics['in_region_fraction'][0]:.3f}")
+
+# %% [markdown]
+# ## Adaptive estimates
+#
+# While the ship is far from the region the reference velocity `ν_re = -ε Jᵀ Ξ_e` is huge, the saturated
+# input cannot follow, and the update law integrates the large error: θ̂ drifts far from the true values.
+
+# %%
+theta = np.asarray(theta_true(calm["rc"].config.vessel.params()))
+show(plots.estimates(both, theta), dpi=70)

@@ -1,0 +1,200 @@
+"""`jaxusv reproduce --quick` end to end, plus the pieces it is built from.
+
+The end-to-end test runs the command in a fresh process (as CI and users do) once per
+session; the other tests read its output directory.  Figure functions are tested on
+synthetic series (no JAX).
+"""
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SWEEPS
+
+from jaxusv import plots, reproduce
+from jaxusv.config import load_config
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="session")
+def quick_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "out"
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "jaxusv", "reproduce", "--quick", "--out", str(out)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    wall = time.perf_counter() - t0
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    print(f"jaxusv reproduce --quick: {wall:.1f} s")
+    return out
+
+
+def test_quick_writes_every_output(quick_dir):
+    for name in ("table2.md", "table2.json", "claims.md", "claims.json", "sensitivity.md", "sensitivity.json",
+                 "README.md", "reproduce.json"):
+        assert (quick_dir / name).stat().st_size > 0, name
+    for name in reproduce.FIGURES:
+        data = (quick_dir / "figures" / name).read_bytes()
+        assert data.startswith(PNG) and len(data) > 10_000, name
+    for mode in reproduce.MODES:
+        assert (quick_dir / "figures" / f"mc_{mode}" / "rms_tau.png").exists()
+    for run in ("calm_rc", "calm_nttc", "waves_rc", "waves_nttc"):
+        summary = json.loads((quick_dir / "runs" / run / "summary.json").read_text())
+        assert summary["config"]["controller"]["law"] == run.split("_")[1]
+        with np.load(quick_dir / "runs" / run / "trajectories.npz") as z:
+            assert z["eta"].shape[-1] == 3 and np.isfinite(z["eta"]).all()
+
+
+def test_quick_table2(quick_dir):
+    t2 = json.loads((quick_dir / "table2.json").read_text())
+    assert t2["paper"] == {"rc": [6.41, 3.71, 1.26], "nttc": [4.65, 3.45, 1.14]}
+    assert set(t2["modes"]) == {"continuous", "sampled"}
+    for mode, e in t2["modes"].items():
+        assert e["engine"] == "jaxusv.montecarlo.run"
+        for law in ("rc", "nttc"):
+            d = e["laws"][law]
+            assert d["n_seeds"] == reproduce.QUICK.mc_seeds and d["n_diverged"] == 0
+            assert len(d["study"]) == reproduce.QUICK.levels
+            assert [r["dt"] for r in d["study"]] == [0.005 / 2**j for j in range(reproduce.QUICK.levels)]
+            assert np.all(np.isfinite(d["single_seed"])) and np.all(np.isfinite(d["mc_rms_tau"]["mean"]))
+            # Monte Carlo trajectory 0 has the single run's sea; vmapped arithmetic differs in the last
+            # bits, which the saturated law amplifies (docs/ARCHITECTURE.md), so only close, not equal.
+            np.testing.assert_allclose(d["mc_seed0_rms_tau"], d["single_seed"], rtol=0.05)
+            lo, hi = np.array(d["mc_rms_tau"]["low"]), np.array(d["mc_rms_tau"]["high"])
+            assert np.all(lo <= hi)
+    md = (quick_dir / "table2.md").read_text()
+    assert "6.41" in md and "Step-size study" in md and "Quick run" in md
+
+
+def test_quick_single_seed_matches_simulate(quick_dir):
+    # table2's single-seed continuous values equal the waves figure run (jaxusv simulate).
+    t2 = json.loads((quick_dir / "table2.json").read_text())
+    for law in ("rc", "nttc"):
+        s = json.loads((quick_dir / "runs" / f"waves_{law}" / "summary.json").read_text())
+        np.testing.assert_allclose(t2["modes"]["continuous"]["laws"][law]["single_seed"],
+                                   s["trajectories"][0]["rms_tau"], rtol=1e-12)
+
+
+def test_quick_claims_and_sensitivity(quick_dir):
+    cl = json.loads((quick_dir / "claims.json").read_text())
+    ids = [c["id"] for c in cl["claims"]]
+    assert ids == [f"C{i}" for i in range(1, 11)]
+    allowed = {"holds", "does not hold", "partly", "not measurable in this run"}
+    assert all(c["verdict"] in allowed and c["evidence"] for c in cl["claims"])
+    assert {m["id"] for m in cl["mechanisms"]} >= {"M1", "M2", "M3", "M4", "M5"}
+    text = (quick_dir / "claims.md").read_text()
+    for i in ids:
+        assert f"## {i}:" in text
+    sj = json.loads((quick_dir / "sensitivity.json").read_text())
+    keys = {a["key"] for a in sj["alternatives"]}
+    assert {"R3_phase200", "R4_printed", "R7_ks2x", "R8_sigma3_05R", "R9_theta_true", "R11_q_dt",
+            "R1_skjetne2004"} <= keys
+    for mode in ("continuous", "sampled"):
+        assert "R7_ks2x" in sj["waves"][mode]["nttc"] and "R7_ks2x" not in sj["waves"][mode]["rc"]
+        assert "R3_phase200" not in sj["waves"][mode]["rc"]  # curved part only: calm
+    assert "R3_phase200" in sj["calm"]["rc"] and "R4_printed" in sj["calm"]["nttc"]
+    assert "Which gap matters" in (quick_dir / "sensitivity.md").read_text()
+
+
+def test_quick_switching_equilibrium(quick_dir):
+    # M1: with 2 x the R7 bound, NTTC's position components rest near ln(1+omega)/K_s = 0.95 m, inside the circle.
+    sj = json.loads((quick_dir / "sensitivity.json").read_text())
+    r = sj["waves"]["continuous"]["nttc"]["R7_ks2x"]["final_abs_delta_eta"]["mean"]
+    assert r[0] == pytest.approx(0.95, rel=0.15) and r[1] == pytest.approx(0.95, rel=0.15)
+    base = sj["waves"]["continuous"]["nttc"]["baseline"]["final_distance"]["mean"]
+    assert base == pytest.approx(2.0, abs=0.02)  # at the R7 bound: on the circle
+
+
+def test_scenarios_match_sweeps():
+    for name, path in (("calm", "paper_calm.toml"), ("waves", "paper_waves.toml")):
+        a = reproduce.scenario(name).to_dict()
+        b = load_config(os.path.join(SWEEPS, path)).to_dict()
+        for d in (a, b):
+            d["simulation"].pop("record_every")
+        assert a == b, name
+
+
+def test_cli_rejects_bad_sizes(tmp_path):
+    from jaxusv.cli import main
+
+    assert main(["reproduce", "--quick", "--seeds", "1", "--out", str(tmp_path / "x")]) == 2
+    assert main(["reproduce", "--quick", "--levels", "0", "--out", str(tmp_path / "y")]) == 2
+    (tmp_path / "z").mkdir()
+    (tmp_path / "z" / "f").write_text("x")
+    assert main(["reproduce", "--quick", "--out", str(tmp_path / "z")]) == 2  # non-empty without --force
+
+
+def _synthetic(law="nttc", n=2001, t_final=200.0, curve=True):
+    t = np.linspace(0.0, t_final, n)
+    x0 = 0.4 * t
+    y0 = np.where(t > 100, 10 * np.sin(0.05 * (t - 100)), 0.0) if curve else 0 * t
+    d = np.stack([1.5 * np.cos(0.1 * t), 1.0 * np.sin(0.1 * t), 0.05 * np.sin(0.3 * t)], axis=1)
+    eta0 = np.stack([x0, y0, np.arctan2(np.gradient(y0, t), 0.4)], axis=1)
+    eta = eta0 + d
+    nu = np.stack([0.4 + 0 * t, 0.01 * np.sin(t), 0.001 * np.cos(t)], axis=1)
+    tau = np.stack([np.sin(t), np.cos(t), 0.1 * np.sin(3 * t)], axis=1)
+    rec = {"t": t, "eta": eta, "nu": nu, "tau": tau, "delta_eta": d, "theta_hat": np.zeros((n, 8))}
+    s = plots.series(rec)
+    s.law = law
+    return s, rec
+
+
+def test_series_and_region_geometry():
+    s, _ = _synthetic()
+    np.testing.assert_allclose(s.eta0[:, :2], s.eta[:, :2] - s.delta_eta[:, :2])
+    left, right, c = plots.region_edges(s)
+    ok = np.isfinite(left[:, 0])
+    np.testing.assert_allclose(np.hypot(*(left[ok] - c[ok]).T), s.radius)  # offset by R along the normal
+    np.testing.assert_allclose(np.hypot(*(right[ok] - c[ok]).T), s.radius)
+    # a jump of the centre (R3) is detected and not drawn across
+    j = s.eta.copy()
+    j[1000:, 1] += 90.0
+    sj = plots.Series(s.t, j, s.nu, s.tau, s.delta_eta)
+    jumps = plots.centre_jumps(sj)
+    assert len(jumps) == 1 and jumps[0][0] == pytest.approx(s.t[1000])
+    left, _, _ = plots.region_edges(sj)
+    assert np.isnan(left[:, 0]).sum() == 1
+
+
+def test_every_figure_function_renders(tmp_path):
+    rc, rec_rc = _synthetic("rc")
+    nt, rec_nt = _synthetic("nttc")
+    figs = {
+        "zoom": plots.trajectory_zooms(rc, "RC", zooms=((-5, 20), (50, 70), (500, 600))),
+        "snap": plots.trajectory_snapshots(nt, "NTTC", times=(0, 10, 20, 80, 120, 200, 999)),
+        "yaw": plots.yaw({"RC": rc, "NTTC": nt}),
+        "err": plots.error({"RC": rc, "NTTC": nt}, 2),
+        "vel": plots.velocities({"RC": rc, "NTTC": nt}),
+        "inp": plots.inputs(rc, note="continuous law"),
+        "pose": plots.pose_errors(nt),
+        "rel": plots.relative_position({"NTTC": nt}, {"NTTC": (1.9, 1.9)}, t_from=10),
+        "est": plots.estimates({"RC": rec_rc, "NTTC": rec_nt}, np.ones(8)),
+    }
+    for name, fig in figs.items():
+        assert fig.axes, name
+        for ax in fig.axes:
+            assert ax.get_xlabel() or ax.get_ylabel() or name == "zoom", name
+        plots.save(fig, tmp_path / f"{name}.png", dpi=50)
+        assert (tmp_path / f"{name}.png").read_bytes().startswith(PNG)
+    # the empty zoom window says so instead of failing
+    texts = [t.get_text() for ax in figs["zoom"].axes for t in ax.texts]
+    assert any("no data" in t for t in texts)
+
+
+def test_segment_stats_definitions():
+    t = np.linspace(0, 10, 11)
+    d = np.zeros((11, 3))
+    d[:, 0] = [0.5, 1.95, 1.95, 2.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # R = 2: two boundary samples, one outside
+    d[:, 2] = 0.0
+    s = plots.Series(t, d.copy(), np.zeros((11, 3)), np.zeros((11, 3)), d)
+    st = reproduce.segment_stats(s, 0.0, 10.0)
+    assert st["n"] == 11 and st["inside"] == pytest.approx(10 / 11)
+    assert st["boundary"] == pytest.approx(2 / 10)
+    assert st["exits"] == 1
+    assert math.isnan(reproduce.segment_stats(s, 20.0, 30.0).get("inside", math.nan))
