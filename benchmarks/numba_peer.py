@@ -9,10 +9,11 @@ entry).  Hand-written scalar code: the whole state of one trajectory lives in
 registers, the three sin/cos/atan2 calls of a stage are shared between the law and the
 vessel, nothing is allocated in the step loop.
 
-Noise: each trajectory seeds Numba's thread-local generator with ``seed + index``
-(``np.random.seed`` inside the parallel loop) and draws 6 standard normals per step in
-the loop, so its result does not depend on the thread count; or ``noise`` (an array,
-e.g. JAX's numbers) is read instead, for cross-checks.  The peer does not reproduce
+Noise: each trajectory has its own generator (xoshiro256++ seeded by splitmix64 from
+``seed + index``; standard normals by the 256-layer ziggurat, see
+:func:`_ziggurat_tables`) and draws 6 normals per step inside the loop, so its result
+does not depend on the thread count; or ``noise`` (an array, e.g. JAX's numbers) is
+read instead, for cross-checks.  The peer does not reproduce
 JAX's random numbers, only its arithmetic.
 
 ``fastmath``: the kernels are compiled with LLVM's ``contract`` (FMA), ``arcp``,
@@ -53,6 +54,46 @@ def available():
     if _numba is None:
         return False, f"numba not importable ({_IMPORT_ERROR})"
     return True, _numba.__version__
+
+
+# ----------------------------------------------------------------------------- RNG
+# Per-trajectory generator: xoshiro256++ (Blackman & Vigna) seeded by splitmix64 of
+# seed + index, standard normals by the 256-layer, 52-bit ziggurat (Marsaglia & Tsang
+# 2000, as NumPy's Generator) -- ~5 ns a normal, against ~40 ns for Numba's
+# np.random.standard_normal (Mersenne twister + polar method) that this replaced.
+
+def _ziggurat_tables(n=256, r=3.6541528853610088, v=4.92867323399e-3, bits=52):
+    """(k (uint64), w, f) of the normal ziggurat with ``n`` layers of area ``v``."""
+    m1 = float(2**bits)
+    k = np.zeros(n, np.uint64)
+    w = np.zeros(n)
+    f = np.zeros(n)
+    dn = tn = r
+    q = v / math.exp(-0.5 * dn * dn)
+    k[0] = np.uint64((dn / q) * m1)
+    k[1] = 0
+    w[0] = q / m1
+    w[n - 1] = dn / m1
+    f[0] = 1.0
+    f[n - 1] = math.exp(-0.5 * dn * dn)
+    for i in range(n - 2, 0, -1):
+        dn = math.sqrt(-2.0 * math.log(v / dn + math.exp(-0.5 * dn * dn)))
+        k[i + 1] = np.uint64((dn / tn) * m1)
+        tn = dn
+        f[i] = math.exp(-0.5 * dn * dn)
+        w[i] = dn / m1
+    return k, w, f
+
+
+ZIG_K, ZIG_W, ZIG_F = _ziggurat_tables()
+ZIG_R = 3.6541528853610088
+ZIG_INV_R = 1.0 / ZIG_R
+_U = np.uint64
+_MASK8, _MASK52, _ONE = _U(0xFF), _U(0x000FFFFFFFFFFFFF), _U(1)
+_S1, _S8, _S11, _S17, _S23, _S45 = (_U(x) for x in (1, 8, 11, 17, 23, 45))
+_S27, _S30, _S31, _S64_23, _S64_45 = _U(27), _U(30), _U(31), _U(64 - 23), _U(64 - 45)
+_GOLDEN, _MIX1, _MIX2 = _U(0x9E3779B97F4A7C15), _U(0xBF58476D1CE4E5B9), _U(0x94D049BB133111EB)
+_TWO_M53 = 2.0 ** -53
 
 
 def _need():
@@ -203,16 +244,76 @@ if _numba is not None:
                 t0, t1, t2, d0, d1, d2)
 
     @njit(inline="always", **opts)
-    def normal(noise, b, k, j, use_noise):
-        if use_noise:
-            return noise[b, k, j]
-        return np.random.standard_normal()
+    def splitmix(x):
+        x = x + _GOLDEN
+        z = x
+        z = (z ^ (z >> _S30)) * _MIX1
+        z = (z ^ (z >> _S27)) * _MIX2
+        return x, z ^ (z >> _S31)
+
+    @njit(inline="always", **opts)
+    def xoshiro(s0, s1, s2, s3):
+        """xoshiro256++: (64 random bits, new state)."""
+        a = s0 + s3
+        out = ((a << _S23) | (a >> _S64_23)) + s0
+        t = s1 << _S17
+        s2 ^= s0
+        s3 ^= s1
+        s1 ^= s2
+        s0 ^= s3
+        s2 ^= t
+        s3 = (s3 << _S45) | (s3 >> _S64_45)
+        return out, s0, s1, s2, s3
+
+    @njit(**opts)
+    def znormal(s0, s1, s2, s3):
+        """A standard normal by the ziggurat: (value, new state)."""
+        while True:
+            bits, s0, s1, s2, s3 = xoshiro(s0, s1, s2, s3)
+            idx = bits & _MASK8
+            bits = bits >> _S8
+            neg = (bits & _ONE) != _U(0)
+            rabs = (bits >> _S1) & _MASK52
+            x = rabs * ZIG_W[idx]
+            if neg:
+                x = -x
+            if rabs < ZIG_K[idx]:
+                return x, s0, s1, s2, s3
+            if idx == _U(0):  # the tail beyond r
+                while True:
+                    b1, s0, s1, s2, s3 = xoshiro(s0, s1, s2, s3)
+                    b2, s0, s1, s2, s3 = xoshiro(s0, s1, s2, s3)
+                    xx = -ZIG_INV_R * math.log1p(-((b1 >> _S11) * _TWO_M53))
+                    yy = -math.log1p(-((b2 >> _S11) * _TWO_M53))
+                    if yy + yy > xx * xx:
+                        return (-(ZIG_R + xx) if neg else ZIG_R + xx), s0, s1, s2, s3
+            else:
+                b1, s0, s1, s2, s3 = xoshiro(s0, s1, s2, s3)
+                u = (b1 >> _S11) * _TWO_M53
+                if (ZIG_F[idx - _ONE] - ZIG_F[idx]) * u + ZIG_F[idx] < math.exp(-0.5 * x * x):
+                    return x, s0, s1, s2, s3
+
+    @njit(**opts)
+    def normals(n, seed):
+        """``n`` standard normals of the stream seeded ``seed`` (for tests)."""
+        out = np.empty(n)
+        st, s0 = splitmix(_U(seed))
+        st, s1 = splitmix(st)
+        st, s2 = splitmix(st)
+        st, s3 = splitmix(st)
+        for i in range(n):
+            z, s0, s1, s2, s3 = znormal(s0, s1, s2, s3)
+            out[i] = z
+        return out
 
     @njit(**opts)
     def trajectory(P, nttc, paper, printed, waves, n_steps, dt, b, seed, noise, use_noise, out):
         """One trajectory; writes its accumulators into out[b] (layout: see _unpack)."""
-        if waves and not use_noise:
-            np.random.seed(seed)
+        st, q0 = splitmix(_U(seed))
+        st, q1 = splitmix(st)
+        st, q2 = splitmix(st)
+        st, q3 = splitmix(st)
+        z0 = z1 = z2 = z3 = z4 = z5 = 0.0
         x, y, psi = P[eta0_], P[eta0_ + 1], P[eta0_ + 2]
         u, v, r = P[nu0_], P[nu0_ + 1], P[nu0_ + 2]
         h0, h1, h2, h3 = P[th0_], P[th0_ + 1], P[th0_ + 2], P[th0_ + 3]
@@ -297,9 +398,16 @@ if _numba is not None:
             g7 = h7 + sixth * (k1[13] + 2.0 * k2[13] + 2.0 * k3[13] + k4[13])
             # wave filters advance after the step (noise index k + 1 in JAX's numbering)
             if waves:
-                z0, z1 = normal(noise, b, k, 0, use_noise), normal(noise, b, k, 1, use_noise)
-                z2, z3 = normal(noise, b, k, 2, use_noise), normal(noise, b, k, 3, use_noise)
-                z4, z5 = normal(noise, b, k, 4, use_noise), normal(noise, b, k, 5, use_noise)
+                if use_noise:
+                    z0, z1, z2 = noise[b, k, 0], noise[b, k, 1], noise[b, k, 2]
+                    z3, z4, z5 = noise[b, k, 3], noise[b, k, 4], noise[b, k, 5]
+                else:
+                    z0, q0, q1, q2, q3 = znormal(q0, q1, q2, q3)
+                    z1, q0, q1, q2, q3 = znormal(q0, q1, q2, q3)
+                    z2, q0, q1, q2, q3 = znormal(q0, q1, q2, q3)
+                    z3, q0, q1, q2, q3 = znormal(q0, q1, q2, q3)
+                    z4, q0, q1, q2, q3 = znormal(q0, q1, q2, q3)
+                    z5, q0, q1, q2, q3 = znormal(q0, q1, q2, q3)
                 wu1, wu2 = a00 * wu1 + a01 * wu2 + c00 * z0, a10 * wu1 + a11 * wu2 + c10 * z0 + c11 * z1
                 wv1, wv2 = a00 * wv1 + a01 * wv2 + c00 * z2, a10 * wv1 + a11 * wv2 + c10 * z2 + c11 * z3
                 wr1, wr2 = a00 * wr1 + a01 * wr2 + c00 * z4, a10 * wr1 + a11 * wr2 + c10 * z4 + c11 * z5

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
-import math
 import os
 import platform
 import re
@@ -256,9 +254,8 @@ def _counter() -> _CompileCounter:
 
 
 def jax_forward(cfg: Config, n: int, repeats: int, seed: int = 0) -> dict:
-    """Compile the batched kernel (jaxusv.batch.run_batch, AOT) and time it."""
-    import jax
-
+    """Compile the batched kernel (jaxusv.batch.run_batch, AOT) and time it.
+    Returns (results, the compiled executable)."""
     from . import batch, scenario
 
     s, p = scenario.build(cfg, record=False)
@@ -275,7 +272,9 @@ def jax_forward(cfg: Config, n: int, repeats: int, seed: int = 0) -> dict:
     m = out.metrics
     res = {"batch": n, "n_steps": s.n_steps, "trace_lower_s": t1 - t0, "compile_s": t2 - t1,
            "wall_s": walls, "median_s": med, "steps_per_s": n * s.n_steps / med,
+           "cpu_s": cpus, "median_cpu_s": statistics.median(cpus),
            "cpu_utilisation": statistics.median(c / w for c, w in zip(cpus, walls)),
+           "steps_per_cpu_s": n * s.n_steps / statistics.median(cpus),
            "peak_rss_mb": peak_rss_mb(), "precision": s.dtype,
            "diverged": int(np.sum(np.asarray(m.diverged))),
            "mean_rms_tau": np.mean(np.asarray(m.rms_tau), axis=0).tolist()}
@@ -305,7 +304,7 @@ def recompilation_check(cfg: Config, n: int = 4) -> dict:
     return {"changed": sorted(NUMERIC_CHANGES), "settings_equal": s == s2,
             "jit_cache_size_before": size0, "jit_cache_size_after": size1,
             "backend_compiles": c1 - c0, "recompiled": (size1 != size0) or (c1 != c0),
-            "results_changed": bool(np.any(np.asarray(out.metrics.rms_tau) != np.asarray(out0.metrics.rms_tau)))}
+            "results_changed": bool(np.any(np.asarray(out.metrics.final_eta) != np.asarray(out0.metrics.final_eta)))}
 
 
 # ----------------------------------------------------------------------------- gradients
@@ -314,13 +313,22 @@ GAIN_NAMES = ("beta_u", "beta_v", "beta_r", "eps", "ks_u", "ks_v", "ks_r")
 
 
 def _tuning_cost():
-    """jaxusv.tuning.cost(metrics, params) when that module provides it, else None."""
+    """jaxusv.tuning.cost(metrics, params) when that module provides it (with those two
+    leading parameters), else None: the local :func:`tuning_like_cost` is used."""
+    import inspect
+
     try:
         tuning = importlib.import_module("jaxusv.tuning")
     except ModuleNotFoundError:
         return None
     fn = getattr(tuning, "cost", None)
-    return fn if callable(fn) else None
+    if not callable(fn):
+        return None
+    try:
+        names = list(inspect.signature(fn).parameters)[:2]
+    except (TypeError, ValueError):
+        return None
+    return fn if names == ["metrics", "params"] else None
 
 
 def tuning_like_cost(metrics, params):
@@ -421,6 +429,38 @@ def _computations(text: str) -> dict:
     return comps
 
 
+def _stack_frames(text: str) -> dict:
+    """stack_frame_id -> "file.py:line function" of the innermost frame (HLO text's
+    FileNames / FunctionNames / FileLocations / StackFrames tables, where present)."""
+    tables, cur = {"FileNames": {}, "FunctionNames": {}, "FileLocations": {}, "StackFrames": {}}, None
+    for line in text.splitlines():
+        if line.strip() in tables:
+            cur = tables[line.strip()]
+            continue
+        if cur is None:
+            continue
+        m = re.match(r"^(\d+)\s+(.*)$", line)
+        if not m:
+            cur = None
+            continue
+        cur[int(m.group(1))] = m.group(2)
+    files = {k: os.path.basename(v.strip('"')) for k, v in tables["FileNames"].items()}
+    funcs = {k: v.strip('"') for k, v in tables["FunctionNames"].items()}
+    locs = {}
+    for k, v in tables["FileLocations"].items():
+        f = re.search(r"file_name_id=(\d+)", v)
+        fn = re.search(r"function_name_id=(\d+)", v)
+        ln = re.search(r"\bline=(\d+)", v)
+        if f and fn and ln:
+            locs[k] = f"{files.get(int(f.group(1)), '?')}:{ln.group(1)} {funcs.get(int(fn.group(1)), '?')}"
+    out = {}
+    for k, v in tables["StackFrames"].items():
+        loc = re.search(r"file_location_id=(\d+)", v)
+        if loc:
+            out[k] = locs.get(int(loc.group(1)), "?")
+    return out
+
+
 def hlo_step_stats(text: str) -> dict:
     """Statistics of the step loop in compiled HLO text: the while body with the most
     instructions is the per-step body; counts its fusions, dots, copies, nested loops."""
@@ -447,14 +487,24 @@ def hlo_step_stats(text: str) -> dict:
             n = int(n.group(1)) if n else None
             inner = [o for o, _ in comps.get(b, [])]
             name = re.search(r'op_name="([^"]*)"', line)
+            jits = re.findall(r"jit\((\w+)\)", name.group(1)) if name else []
             nontrivial = sum(1 for o in inner if o not in _TRIVIAL)
             nested.append({"trip_count": n, "ops": nontrivial, "fusions": inner.count("fusion"),
-                           "op_name": name.group(1).split("/")[-2] if name else None})
+                           "op_name": jits[-1] if jits else (name.group(1) if name else None)})
             executed += (n or 1) * nontrivial
+    frames = _stack_frames(text)
+    sources = {}
+    for op, line in comps[body]:
+        if op in ("dot", "copy", "fusion"):
+            fid = re.search(r"stack_frame_id=(\d+)", line)
+            where = frames.get(int(fid.group(1)), "?") if fid else "?"
+            sources.setdefault(op, {}).setdefault(where, 0)
+            sources[op][where] += 1
+    top = {op: dict(sorted(d.items(), key=lambda kv: -kv[1])[:12]) for op, d in sources.items()}
     return {"found": True, "body": body, "trip_count": trips, "instructions": len(ops),
             "fusions": counts.get("fusion", 0), "dots": counts.get("dot", 0), "copies": counts.get("copy", 0),
             "custom_calls": counts.get("custom-call", 0), "nested_while": nested,
-            "ops_executed_per_step": executed, "opcode_counts": counts}
+            "ops_executed_per_step": executed, "opcode_counts": counts, "sources": top}
 
 
 def _cost(compiled) -> dict:
@@ -529,8 +579,10 @@ def numba_forward(mod, cfg: Config, n: int, repeats: int, threads=None) -> dict:
         cpus.append(time.process_time() - c0)
     med = statistics.median(walls)
     return {"batch": n, "n_steps": last["n_steps"], "wall_s": walls, "median_s": med,
+            "cpu_s": cpus, "median_cpu_s": statistics.median(cpus),
             "steps_per_s": n * last["n_steps"] / med, "peak_rss_mb": peak_rss_mb(),
             "cpu_utilisation": statistics.median(c / w for c, w in zip(cpus, walls)),
+            "steps_per_cpu_s": n * last["n_steps"] / statistics.median(cpus),
             "threads": last["threads"], "diverged": int(np.sum(last["metrics"]["diverged"])),
             "mean_rms_tau": np.mean(last["metrics"]["rms_tau"], axis=0).tolist()}
 
@@ -539,11 +591,16 @@ def numba_forward(mod, cfg: Config, n: int, repeats: int, threads=None) -> dict:
 
 def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float | None = None,
               repeats: int = 3, precision: str | None = None, quick: bool = False,
-              numpy: bool = True, numba: bool = True, grad: bool = True, roof: bool = True,
+              numpy: bool = True, numba: bool = True, grad: bool | None = None, roof: bool = True,
               recompile: bool = True, numpy_t_final: float = 1.0, grad_batch: int | None = None,
               grad_t_final: float | None = None, horizons=None, numba_threads=None, progress=None) -> dict:
-    """Run the benchmark; returns a JSON-able dict (see :func:`format_table`)."""
+    """Run the benchmark; returns a JSON-able dict (see :func:`format_table`).
+
+    ``grad=None``: the gradient benchmark runs except with ``quick`` (its two compiles
+    take minutes on a small machine)."""
     say = progress or (lambda *a: None)
+    if grad is None:
+        grad = not quick
     if quick:
         batches, t_final, repeats = QUICK["batches"], QUICK["t_final"], min(repeats, QUICK["repeats"])
         numpy_t_final = QUICK["numpy_t_final"]
@@ -599,6 +656,8 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
             row["numba"] = numba_forward(nb_mod, cfg, n, repeats, numba_threads)
             row["numba"]["wall_full_horizon_s"] = n * n_full / row["numba"]["steps_per_s"]
             row["jax_over_numba"] = row["jax"]["steps_per_s"] / row["numba"]["steps_per_s"]
+            # per CPU-second (process CPU time, all threads): less sensitive to a loaded machine
+            row["jax_over_numba_per_cpu_s"] = row["jax"]["steps_per_cpu_s"] / row["numba"]["steps_per_cpu_s"]
         rows.append(row)
     res["rows"] = rows
     lap("forward")
@@ -629,6 +688,8 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
         res["recompilation"] = recompilation_check(cfg, min(batches))
         lap("recompilation")
 
+    if not grad:
+        res["gradient_skipped"] = "--quick (use --grad to include it)" if quick else "not requested"
     if grad:
         gb = grad_batch or min(batches)
         gt = grad_t_final or cfg.simulation.t_final
@@ -668,20 +729,20 @@ def horizon_sweep(cfg, n, horizons, repeats, nb_mod, say, rows) -> dict:
         say(f"jax: horizon {T:g} s, batch {n} ...")
         reuse = next((r for r in rows if r["batch"] == n and r["jax"]["n_steps"] == round(T / cfg.simulation.dt)), None)
         j = reuse["jax"] if reuse else jax_forward(c, n, repeats)[0]
-        pt = {"t_final": T, "n_steps": j["n_steps"], "jax_median_s": j["median_s"]}
+        pt = {"t_final": T, "n_steps": j["n_steps"], "jax_median_s": j["median_s"], "jax_cpu_s": j["median_cpu_s"]}
         if nb_mod is not None:
-            pt["numba_median_s"] = (reuse["numba"] if reuse and "numba" in reuse
-                                    else numba_forward(nb_mod, c, n, repeats))["median_s"]
+            nb = reuse["numba"] if reuse and "numba" in reuse else numba_forward(nb_mod, c, n, repeats)
+            pt["numba_median_s"], pt["numba_cpu_s"] = nb["median_s"], nb["median_cpu_s"]
         pts.append(pt)
     out = {"batch": n, "points": pts}
     for who in ("jax", "numba"):
-        key = f"{who}_median_s"
-        if len(pts) >= 2 and all(key in p for p in pts):
-            x = np.array([p["t_final"] for p in pts])
-            y = np.array([p[key] for p in pts])
-            slope, icpt = np.polyfit(x, y, 1)
-            r2 = 1 - np.sum((y - (slope * x + icpt)) ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300)
-            out[who] = {"slope_s_per_s": slope, "intercept_s": icpt, "r2": r2}
+        for kind, key in (("", f"{who}_median_s"), ("_cpu", f"{who}_cpu_s")):
+            if len(pts) >= 2 and all(key in p for p in pts):
+                x = np.array([p["t_final"] for p in pts])
+                y = np.array([p[key] for p in pts])
+                slope, icpt = np.polyfit(x, y, 1)
+                r2 = 1 - np.sum((y - (slope * x + icpt)) ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300)
+                out[who + kind] = {"slope_s_per_s": slope, "intercept_s": icpt, "r2": r2}
     return out
 
 
@@ -732,7 +793,7 @@ def format_table(res: dict) -> str:
                      + (" -- SHARED machine: timings are noisy" if mc.get("shared") else ""))
     lines.append("")
     hdr = (f"{'batch':>6} | {'JAX steps/s':>11} | {'Numba steps/s':>13} | {'JAX/Numba':>9} | {'JAX/NumPy':>9} | "
-           f"{'compile s':>9} | {'JAX RSS MB':>10} | {'Numba RSS MB':>12} | {'JAX cores':>9} | "
+           f"{'compile s':>9} | {'JAX RSS MB':>10} | {'Numba RSS MB':>12} | {'JAX cpu/wall':>12} | "
            f"{'JAX wall ' + format(sc['full_t_final'], 'g') + ' s':>14}")
     lines.append(hdr)
     lines.append("-" * len(hdr))
@@ -741,8 +802,13 @@ def format_table(res: dict) -> str:
         lines.append(f"{r['batch']:>6} | {_g(j['steps_per_s']):>11} | {_g(n.get('steps_per_s')):>13} | "
                      f"{_g(r.get('jax_over_numba')):>9} | {_g(r.get('jax_over_numpy')):>9} | "
                      f"{j['compile_s']:>9.2f} | {j['peak_rss_mb']:>10.0f} | {_g(n.get('peak_rss_mb'), '{:.0f}'):>12} | "
-                     f"{j['cpu_utilisation']:>9.2f} | {_g(j['wall_full_horizon_s'], '{:.1f}'):>14}"
+                     f"{j['cpu_utilisation']:>12.2f} | {_g(j['wall_full_horizon_s'], '{:.1f}'):>14}"
                      + (" (extrap.)" if sc["extrapolated"] else ""))
+    if res["numba"].get("available") and any("jax_over_numba_per_cpu_s" in r for r in res["rows"]):
+        lines.append("per CPU-second (process CPU time of all threads; robust to other load): "
+                     + "; ".join(f"batch {r['batch']}: JAX {r['jax']['steps_per_cpu_s']:.3g}, Numba "
+                                 f"{r['numba']['steps_per_cpu_s']:.3g}, ratio {r['jax_over_numba_per_cpu_s']:.3g}"
+                                 for r in res["rows"] if "jax_over_numba_per_cpu_s" in r))
     lines.append(f"(median of {res['repeats']} runs; compile excluded; RSS = peak during the measurement, "
                  f"process baseline {_g(res.get('rss_baseline_mb'), '{:.0f}')} MB; "
                  f"Numba compile/cache load {_g(nb.get('compile_or_cache_load_s'), '{:.1f}')} s)")
@@ -753,6 +819,8 @@ def format_table(res: dict) -> str:
     else:
         lines.append(f"NumPy peer: unavailable ({npy.get('why_not')})")
     g = res.get("gradient")
+    if not g:
+        lines.append(f"gradient: skipped ({res.get('gradient_skipped', 'not requested')})")
     if g:
         fp = g["forward_pass"]
         lines.append(f"gradient of J(beta, eps, ks) [{g['cost']}], batch {g['batch']}, {fp['n_steps']} steps: "
@@ -761,7 +829,9 @@ def format_table(res: dict) -> str:
             m = g[f"{mode}_mode"]
             lines.append(f"  {mode:>7}: {m['steps_per_s']:.3g} steps/s = {m['relative_to_forward']:.3f} x forward "
                          f"(compile {m['compile_s']:.1f} s, RSS {m['peak_rss_mb']:.0f} MB; {m['how']})")
-        lines.append(f"  modes agree to {g['modes_agree_rel']:.1e} (relative)")
+        gmax = max(abs(x) for x in g["reverse_mode"]["gradient"])
+        lines.append(f"  J = {g['reverse_mode']['value']:.4g}, max |dJ/dtheta| = {gmax:.3g}; modes agree to "
+                     f"{g['modes_agree_rel']:.1e} (relative)")
     rf = res.get("roofline")
     if rf:
         lines.append(f"roofline: {rf['flops_per_step']:.0f} flops, {rf['transcendentals_per_step']:.0f} "
@@ -787,9 +857,10 @@ def format_table(res: dict) -> str:
     if hs:
         for who in ("jax", "numba"):
             if who in hs:
-                fit = hs[who]
+                fit, cpu = hs[who], hs.get(who + "_cpu")
                 lines.append(f"wall vs horizon ({who}, batch {hs['batch']}): {fit['slope_s_per_s']:.3g} s per simulated s, "
-                             f"intercept {fit['intercept_s']:.3g} s, R^2 = {fit['r2']:.5f}")
+                             f"intercept {fit['intercept_s']:.3g} s, R^2 = {fit['r2']:.5f}"
+                             + (f"; CPU time: R^2 = {cpu['r2']:.5f}, intercept {cpu['intercept_s']:.3g} s" if cpu else ""))
     lines.append("targets (reported, not asserted):")
     for k, t in res["targets"].items():
         meas = t["measured"]
@@ -811,9 +882,9 @@ def write_plots(res: dict, folder) -> list:
     rows = res["rows"]
     b = [r["batch"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(b, [r["jax"]["steps_per_s"] for r in rows], "o-", label=f"JAX ({res['machine']['precision']})")
+    ax.plot(b, [r["jax"]["steps_per_s"] for r in rows], "o-", color="C0", label=f"JAX ({res['machine']['precision']})")
     if all("numba" in r for r in rows):
-        ax.plot(b, [r["numba"]["steps_per_s"] for r in rows], "s-", label="Numba peer (float64)")
+        ax.plot(b, [r["numba"]["steps_per_s"] for r in rows], "s-", color="C1", label="Numba peer (float64)")
     if res.get("numpy", {}).get("available"):
         ax.axhline(res["numpy"]["steps_per_s"], color="grey", ls="--", label="NumPy peer (1 trajectory)")
     ax.set_xscale("log", base=2)
@@ -832,14 +903,14 @@ def write_plots(res: dict, folder) -> list:
     if hs and len(hs["points"]) >= 2:
         fig, ax = plt.subplots(figsize=(6, 4))
         x = np.array([q["t_final"] for q in hs["points"]])
-        for who, mark in (("jax", "o"), ("numba", "s")):
+        for who, mark, colour in (("jax", "o", "C0"), ("numba", "s", "C1")):
             key = f"{who}_median_s"
             if all(key in q for q in hs["points"]):
-                ax.plot(x, [q[key] for q in hs["points"]], mark, label=f"{who} (batch {hs['batch']})")
+                ax.plot(x, [q[key] for q in hs["points"]], mark, color=colour, label=f"{who} (batch {hs['batch']})")
                 if who in hs:
                     xx = np.linspace(0, x.max(), 50)
-                    ax.plot(xx, hs[who]["slope_s_per_s"] * xx + hs[who]["intercept_s"], "-", alpha=0.6,
-                            label=f"{who} fit, R^2={hs[who]['r2']:.4f}")
+                    ax.plot(xx, hs[who]["slope_s_per_s"] * xx + hs[who]["intercept_s"], "-", color=colour,
+                            alpha=0.6, label=f"{who} fit, R^2={hs[who]['r2']:.4f}")
         ax.set_xlabel("simulated horizon (s)")
         ax.set_ylabel("wall time (s)")
         ax.set_title("wall time against horizon (compile excluded)")
@@ -875,6 +946,7 @@ def _add_arguments(p: argparse.ArgumentParser, common) -> None:
     p.add_argument("--grad-batch", type=int, default=None, help="batch of the gradient benchmark (default: smallest --batch)")
     p.add_argument("--grad-t-final", type=float, default=None, help="horizon (s) of the gradient benchmark (default: --t-final)")
     p.add_argument("--numba-threads", type=int, default=None, help="Numba threads (default: all cores)")
+    p.add_argument("--grad", action="store_true", default=None, help="include the gradient benchmark with --quick")
     for flag, what in (("numba", "the Numba peer"), ("numpy", "the NumPy peer"), ("grad", "the gradient benchmark"),
                        ("roofline", "the roofline (3 extra compiles)"), ("recompile", "the recompilation check")):
         p.add_argument(f"--no-{flag}", action="store_true", help=f"skip {what}")
@@ -893,7 +965,8 @@ def cmd_bench(args) -> int:
         horizons = [T / 4, T / 2, T]
     progress = None if args.quiet else (lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True))
     res = run_bench(cfg, batches=args.batch, t_final=t_final, repeats=args.repeats, precision=args.precision,
-                    quick=args.quick, numpy=not args.no_numpy, numba=not args.no_numba, grad=not args.no_grad,
+                    quick=args.quick, numpy=not args.no_numpy, numba=not args.no_numba,
+                    grad=False if args.no_grad else args.grad,
                     roof=not args.no_roofline, recompile=not args.no_recompile, numpy_t_final=args.numpy_t_final,
                     grad_batch=args.grad_batch, grad_t_final=args.grad_t_final, horizons=horizons,
                     numba_threads=args.numba_threads, progress=progress)
