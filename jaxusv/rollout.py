@@ -210,7 +210,7 @@ def _observe(s: Settings, p: Params, k, state: State):
     return _applied(s, p, plant, out.tau), out.delta_eta
 
 
-def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State, acc: mt.Accumulator):
+def _step(s: Settings, p: Params, wave_model: wv.WaveModel, k, z, state: State, acc: mt.Accumulator):
     state = _prepare(s, p, k, state)
     t = _time(s, k)
     tau_wave = wv.force(wave_model, state.wave) if s.waves else jnp.zeros(3, s.dtype)
@@ -222,13 +222,12 @@ def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State
     acc = mt.accumulate(acc, p.region, p.gains.kp, t, tau_k, d_k, state.diverged)
 
     wave = state.wave
-    if s.waves:
-        nxt = k + 1
-        advance = lambda w: wv.step(wave_model, w, key, nxt // s.wave_hold)
+    if s.waves:  # z: this step's noise draws, precomputed for the block (see _run_steps)
+        advance = lambda w: wv.advance(wave_model, w, z)
         if s.wave_hold == 1:
             wave = advance(wave)
         else:
-            wave = jax.lax.cond(nxt % s.wave_hold == 0, advance, lambda w: w, wave)
+            wave = jax.lax.cond((k + 1) % s.wave_hold == 0, advance, lambda w: w, wave)
 
     bad = ~(jnp.all(jnp.isfinite(plant.eta)) & jnp.all(jnp.isfinite(plant.nu))
             & jnp.all(jnp.isfinite(plant.theta_hat))) | jnp.any(jnp.abs(plant.nu) > s.divergence_bound)
@@ -246,12 +245,21 @@ def _sample(s: Settings, p: Params, k, state: State) -> Record:
 
 
 def _run_steps(s, p, wave_model, key, k0, n, carry, checkpoint=False):
-    def body(c, k):
-        return _step(s, p, wave_model, key, k, *c), None
+    """Steps k0 .. k0+n-1.  The wave noise of the whole block is drawn up front (a
+    vmap over k of ``normal(fold_in(key, (k+1) // wave_hold))``): the same numbers as
+    drawing them step by step, without the threefry loops inside the step body."""
+    ks = k0 + jnp.arange(n)
+    if s.waves:
+        zs = jax.vmap(lambda k: wv.noise(key, (k + 1) // s.wave_hold, s.dtype))(ks)
+    else:
+        zs = jnp.zeros((n, 0), s.dtype)
+
+    def body(c, kz):
+        return _step(s, p, wave_model, kz[0], kz[1], *c), None
 
     if checkpoint:
         body = jax.checkpoint(body)
-    carry, _ = jax.lax.scan(body, carry, k0 + jnp.arange(n))
+    carry, _ = jax.lax.scan(body, carry, (ks, zs))
     return carry
 
 

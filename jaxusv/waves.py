@@ -66,10 +66,19 @@ def initial_state(dtype=jnp.float64):
     return jnp.zeros((3, 2), dtype)
 
 
+def noise(key, index, dtype=jnp.float64):
+    """The standard normal draws (3, 2) of hold interval ``index``: ``normal(fold_in(key, index))``."""
+    return jax.random.normal(jax.random.fold_in(key, index), (3, 2), dtype)
+
+
+def advance(model: WaveModel, x, z):
+    """x+ = A_d x + chol(Q_d) z for the 3 filters (x, z: (3, 2))."""
+    return x @ model.A_d.T + z @ model.chol.T
+
+
 def step(model: WaveModel, x, key, index):
     """Advance the 3 filters one hold interval; noise from ``fold_in(key, index)``."""
-    z = jax.random.normal(jax.random.fold_in(key, index), x.shape, x.dtype)
-    return x @ model.A_d.T + z @ model.chol.T
+    return advance(model, x, noise(key, index, x.dtype))
 
 
 def force(model: WaveModel, x):
