@@ -1,0 +1,77 @@
+"""Figures of a tuning run (Matplotlib only, no pyplot: ``fig.savefig(path)`` renders with Agg).
+
+- :func:`loss_figure`: training cost per iteration, its input and region terms, and
+  the gradient norm (the optimiser sees the clipped gradient).
+- :func:`inputs_figure`: tau_u, tau_v, tau_r histories of the same held-out
+  trajectory (same sea, same perturbed vessel) with the initial and the tuned gains.
+"""
+from __future__ import annotations
+
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+from matplotlib.figure import Figure
+
+_COLOURS = {"initial": "tab:red", "tuned": "tab:blue", "random_search": "tab:green"}
+_TAU = (("tau_u", "N"), ("tau_v", "N"), ("tau_r", "N m"))
+
+
+def loss_figure(history: Sequence[Mapping], title: Optional[str] = None,
+                held_out: Optional[Mapping] = None, held_out_horizon: Optional[float] = None) -> Figure:
+    """Cost per iteration (log scale) with its two terms; right panel: gradient norm.
+
+    ``held_out`` (optional): {"initial": cost, "tuned": cost, ...} drawn as horizontal lines
+    (held-out samples, possibly over a longer horizon than the training batches)."""
+    h = [r for r in history if not r.get("failed")]
+    it = np.array([r["iteration"] for r in h])
+    fig = Figure(figsize=(9.0, 3.6), layout="constrained")
+    ax, axg = fig.subplots(1, 2, width_ratios=(2, 1))
+    for key, label, style in (("cost", "cost J", dict(color="k", lw=1.6)),
+                              ("input", "input term", dict(color="tab:blue", lw=1.0)),
+                              ("region", "region term", dict(color="tab:orange", lw=1.0))):
+        y = np.array([r[key] for r in h], float)
+        if np.any(y > 0):
+            ax.plot(it, np.where(y > 0, y, np.nan), label=label, **style)
+    hz = f" ({held_out_horizon:g} s)" if held_out_horizon else ""
+    for name, value in (held_out or {}).items():
+        if value is not None and np.isfinite(value) and value > 0:
+            ax.axhline(value, color=_COLOURS.get(name, "tab:gray"), ls=":", lw=1.0, label=f"held-out{hz}, {name}")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("training batch mean")
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    g = np.array([r["grad_norm"] for r in h], float)
+    axg.plot(it, np.where(g > 0, g, np.nan), color="tab:purple", lw=1.0)
+    axg.set_yscale("log")
+    axg.set_xlabel("iteration")
+    axg.set_ylabel("|dJ/dz| (before clipping)")
+    axg.grid(True, which="both", alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return fig
+
+
+def inputs_figure(runs: Mapping[str, Mapping], tau_max: Sequence[float] = (20.0, 15.0, 15.0),
+                  title: Optional[str] = None) -> Figure:
+    """tau histories: ``runs`` = {label: {"t": (n,), "tau": (n, 3)}} (a leading axis of 1 is accepted)."""
+    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    axes = fig.subplots(3, 1, sharex=True)
+    for label, run in runs.items():
+        t = np.asarray(run["t"]).reshape(-1)
+        tau = np.asarray(run["tau"]).reshape(-1, 3)
+        for i, ax in enumerate(axes):
+            rms = float(np.sqrt(np.mean(tau[:, i] ** 2)))
+            ax.plot(t, tau[:, i], color=_COLOURS.get(label, None), lw=0.6, alpha=0.85,
+                    label=f"{label} (RMS of samples {rms:.3g})")
+    for i, ax in enumerate(axes):
+        name, unit = _TAU[i]
+        ax.axhline(tau_max[i], color="k", lw=0.5, ls=":")
+        ax.axhline(-tau_max[i], color="k", lw=0.5, ls=":")
+        ax.set_ylabel(f"{name} [{unit}]")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return fig
