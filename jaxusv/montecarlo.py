@@ -263,9 +263,11 @@ class GainSet:
         items = [(k, v) for k, v in self.overrides.items() if k != "law"]
         return ", ".join(f"{k}={v}" for k, v in items) or "nominal"
 
-    def describe(self) -> dict:
+    def describe(self, law: Optional[str] = None) -> dict:
+        """As run under ``law`` (a set without its own law runs under every law of the plan)."""
+        controller = {**self.controller, "law": law} if law else self.controller
         return {"index": self.index, "source": self.source, "label": self.label,
-                "overrides": self.overrides, "controller": self.controller}
+                "overrides": self.overrides, "controller": controller}
 
 
 @dataclass
@@ -699,7 +701,7 @@ def summarise(plan: Plan, metrics: dict, timing: dict) -> dict:
         "axes": list(AXES),
         "shape": {lp.law: list(lp.shape) for lp in plan.laws},
         "n_trajectories": plan.n, "n_diverged": n_div,
-        "gain_sets": {lp.law: [gs.describe() for gs in lp.gain_sets] for lp in plan.laws},
+        "gain_sets": {lp.law: [gs.describe(lp.law) for gs in lp.gain_sets] for lp in plan.laws},
         "levels": [{"index": l, "spread": lv, "label": level_label(lv)} for l, lv in enumerate(mc.spread)],
         "distribution": mc.distribution, "nominal_first": mc.nominal_first, "per_seed": mc.per_seed,
         "initial_spread": list(mc.initial_spread),

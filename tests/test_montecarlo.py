@@ -411,3 +411,10 @@ def test_two_processes_match_one(baseline, env, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["timing"]["n_processes"] == 2 and s["timing"]["jobs_computed_here"] == 2
     assert_same_results(out, baseline)
+
+
+def test_gain_set_description_names_the_law_it_ran_under():
+    """A set without its own law runs under every law of the plan; its summary entry says which."""
+    gs = mc.GainSet(0, "controller", {}, None, {"law": "nttc", "eps": 5.0}, None)
+    assert gs.describe("rc")["controller"]["law"] == "rc"
+    assert gs.describe()["controller"]["law"] == "nttc"
