@@ -33,11 +33,6 @@ class LawOutput(NamedTuple):
     delta_eta: jnp.ndarray      # (3,) eta - eta0, yaw wrapped
 
 
-def ks_bound(omega, sigma, bounds):
-    """The smallest admissible K_s: ln(1 + omega_i) / (R_i - sigma_i), Eq. 18 (R7)."""
-    return jnp.log1p(omega) / (bounds - sigma)
-
-
 def regression(nu, nu_re):
     """Phi(nu, nu_re) (3, 8), Eq. 14, for theta = [Y_|r|v, Y_r, Y_|v|r, Y_|r|r, N_|r|v, N_r, N_|v|r, N_|r|r]."""
     v, r = nu[1], nu[2]

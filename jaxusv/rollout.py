@@ -122,11 +122,6 @@ def cast(params: Params, dtype) -> Params:
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
 
 
-def stability_limit(beta, m_diag) -> jnp.ndarray:
-    """max_i beta_i / m_ii (1/s): |lambda| of the fastest velocity loop (R12)."""
-    return jnp.max(jnp.asarray(beta) / jnp.asarray(m_diag))
-
-
 def _law(s: Settings, p: Params, t, plant: Plant):
     return control(s.law, s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains,
                    t, plant.eta, plant.nu, plant.theta_hat)

@@ -90,11 +90,6 @@ def mass_matrix(p: VesselParams):
     ])
 
 
-def mass_diagonal(p: VesselParams):
-    """[m11, m22, m33]: the inertias the stability bound of R12 divides by."""
-    return jnp.stack([p.m - p.Xudot, p.m - p.Yvdot, p.Iz - p.Nrdot])
-
-
 def coriolis_matrix(p: VesselParams, nu):
     """C(nu) (3, 3), skew-symmetric, Eq. 2."""
     u, v, r = nu[0], nu[1], nu[2]
