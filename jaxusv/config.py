@@ -37,9 +37,11 @@ class Simulation:
     precision: str = _opt("float64", choices=("float64", "float32"))
     seed: int = _opt(0, nonnegative=True, maximum=2**63 - 1)  # jax.random.key takes int64
     divergence_bound: float = _opt(100.0, positive=True)
-    # Continuous mode (R15): "adaptive" = error-controlled embedded pair, dt only places the
-    # wave-hold breakpoints; "rk4" = fixed steps of dt.  Sampled mode always steps RK4 at dt.
-    integrator: str = _opt("rk4", choices=("adaptive", "rk4"))
+    # R15: "adaptive" = error-controlled embedded pair (continuous mode), dt only places the
+    # wave-hold breakpoints; "rk4" = fixed steps of dt; "auto" = adaptive in continuous mode
+    # without an actuator lag (the fast mode of R15), RK4 in sampled and lag modes
+    # (physical modes that fixed steps resolve).  Sampled mode always steps RK4 at dt.
+    integrator: str = _opt("rk4", choices=("auto", "adaptive", "rk4"))
     pair: str = _opt("dopri5", choices=("dopri5", "bosh3"))
     rtol: float = _opt(1e-10, positive=True)  # 1e-10: RMS tau within 0.04 % of the limits (Table 2, seed 0)
     atol: float = _opt(1e-10, positive=True)
@@ -255,7 +257,7 @@ class Config:
                     f"controller.period: {ctl.period:g} s is unstable for the sampled loop "
                     f"(max beta_i/m_ii * period must be < 2); "
                     f"largest stable period = {stability.max_period(ctl.beta, m_ii):.6g} s", key="controller.period")
-        if sim.integrator == "adaptive":  # R15: tolerances the precision can meet
+        if self.integrator() == "adaptive":  # R15: tolerances the precision can meet
             floor = 1e-6 if sim.precision == "float32" else 1e-14
             for name in ("rtol", "atol"):
                 if getattr(sim, name) < floor:
@@ -263,6 +265,17 @@ class Config:
                                       f"can resolve; use >= {floor:g}", key=f"simulation.{name}")
 
     # -- views ------------------------------------------------------------------
+    def integrator(self) -> str:
+        """The integrator a run uses, ``"adaptive"`` or ``"rk4"``: ``simulation.integrator``
+        with ``"auto"`` resolved (R15).  The continuous law without an actuator lag has the
+        fast saturation-bounded mode, which only error control resolves at a bearable cost;
+        the held law (sampled mode) and a lag filter it, and fixed steps of dt serve."""
+        chosen = self.simulation.integrator
+        if chosen != "auto":
+            return chosen
+        lag = any(T > 0 for T in self.actuator.time_constant)
+        return "adaptive" if self.controller.sampling == "continuous" and not lag else "rk4"
+
     def to_dict(self) -> dict:
         """The fully resolved config (every key, defaults filled in), TOML layout."""
         out = {}

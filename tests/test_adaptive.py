@@ -146,7 +146,7 @@ def test_config_keys_and_refusals():
     from jaxusv.sim.rollout import integration
 
     cfg = load_config(None, {"simulation.integrator": "adaptive", "simulation.rtol": 1e-8, "simulation.pair": "bosh3"})
-    assert integration(cfg.simulation) == {"integrator": "adaptive", "pair": "bosh3", "rtol": 1e-8, "atol": 1e-10,
+    assert integration(cfg) == {"integrator": "adaptive", "pair": "bosh3", "rtol": 1e-8, "atol": 1e-10,
                                            "max_substeps": 100_000}
     for changes, key in [({"simulation.rtol": 1e-16}, "simulation.rtol"),
                          ({"simulation.precision": "float32", "simulation.rtol": 1e-6, "simulation.atol": 1e-9}, "simulation.atol"),

@@ -104,16 +104,16 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
             raise ConfigError(f"convergence: step {dt:g} s must divide simulation.dt = {dt0:g} s", key="simulation.dt")
         c = cfg.updated({"simulation.dt": dt, "simulation.integrator": "rk4",
                          "simulation.record_every": cfg.simulation.record_every * int(round(hold))})
-        s = dataclasses.replace(settings(c, record=False, wave_hold=int(round(hold))), **integration(c.simulation))
+        s = dataclasses.replace(settings(c, record=False, wave_hold=int(round(hold))), **integration(c))
         rows.append(_row(s, c, f"rk4 dt={dt:.6g}"))
         if progress:
             print(f"  dt = {dt:.6g} s done", flush=True)
     ref = None
     if adaptive is None:
-        adaptive = cfg.simulation.integrator == "adaptive"
+        adaptive = cfg.integrator() == "adaptive"
     if adaptive and cfg.controller.sampling == "continuous":
         c = cfg.updated({"simulation.integrator": "adaptive"})
-        s = dataclasses.replace(settings(c, record=False), **integration(c.simulation))
+        s = dataclasses.replace(settings(c, record=False), **integration(c))
         ref = _row(s, c, f"adaptive {s.pair} rtol={s.rtol:g} atol={s.atol:g}")
         for row in rows:
             row["rel_to_adaptive"] = {k: np.abs(row[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-300)

@@ -91,9 +91,11 @@ class Settings:
         return tj.resolve(self.trajectory, self.curve_yaw, self.trajectory_fn)
 
 
-def integration(sim) -> dict:
-    """The :class:`Settings` fields set by a config's ``[simulation]`` integrator keys (R15)."""
-    return {"integrator": sim.integrator, "pair": sim.pair, "rtol": sim.rtol, "atol": sim.atol,
+def integration(cfg) -> dict:
+    """The :class:`Settings` fields set by a config's ``[simulation]`` integrator keys (R15),
+    ``"auto"`` resolved by :meth:`jaxusv.config.Config.integrator`."""
+    sim = cfg.simulation
+    return {"integrator": cfg.integrator(), "pair": sim.pair, "rtol": sim.rtol, "atol": sim.atol,
             "max_substeps": sim.max_substeps}
 
 

@@ -51,7 +51,7 @@ def settings(cfg: Config, trajectory_fn: Optional[Callable] = None, record: bool
         lag=any(T > 0 for T in cfg.actuator.time_constant),
         dtype=sim.precision,
         divergence_bound=sim.divergence_bound,
-        **integration(sim),
+        **integration(cfg),
         record=record,
     )
 
