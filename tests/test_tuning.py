@@ -66,6 +66,46 @@ def test_lag_allows_continuous_mode():
     assert tu.problem(cfg).settings.lag
 
 
+# ----------------------------------------------------------------------------- size of a run (issue 14 item 6)
+
+@pytest.mark.parametrize("changes, culprit", [
+    ({"tuning.horizon": 1e9}, "tuning.horizon"),                  # ran for ever with no progress
+    ({"tuning.iterations": 10**7}, "tuning.iterations"),
+    ({"tuning.seeds_per_iteration": 10**6, "tuning.mode": "fd"}, "tuning.seeds_per_iteration"),
+    ({"tuning.eval_trajectories": 10**6}, "tuning.eval_trajectories"),
+    ({"tuning.eval_horizon": 1e8}, "tuning.eval_horizon"),
+])
+def test_a_run_that_cannot_finish_is_refused_with_its_estimate(changes, culprit):
+    with pytest.raises(ConfigError) as e:
+        _cfg(**{"tuning.iterations": 30, **changes})
+    msg = str(e.value)
+    assert e.value.key == culprit and msg.startswith(culprit + ":") and "\n" not in msg, msg
+    assert "trajectory-steps" in msg and "tuning.max_steps = 1e+11" in msg
+    raised = _cfg(**{"tuning.iterations": 30, **changes, "tuning.max_steps": 1e30})  # the bound is the user's
+    assert tu.work.estimate(raised, raised.extra["tuning"]).total > 1e11
+
+
+def test_a_reverse_pass_that_cannot_fit_is_refused(monkeypatch):
+    cfg = _cfg(**{"tuning.mode": "reverse", "tuning.horizon": 10.0})
+    w = tu.work.estimate(cfg, cfg.extra["tuning"])
+    assert w.reverse_bytes > 0 and w.per_iteration == 2 * 8
+    monkeypatch.setattr(tu.work, "physical_memory", lambda: w.reverse_bytes)  # half of it is the limit
+    with pytest.raises(ConfigError, match="reverse pass of 8 trajectories x 2,000 steps") as e:
+        _cfg(**{"tuning.mode": "reverse", "tuning.horizon": 10.0})
+    assert e.value.key == "tuning.seeds_per_iteration"  # 8 is its default; 10 s is below the default horizon
+    _cfg(**{"tuning.mode": "fd", "tuning.horizon": 10.0})  # no reverse pass: nothing stored
+
+
+def test_cli_refuses_a_run_that_cannot_finish_before_writing(tmp_path, capsys):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY.replace("[tuning]", "[tuning]\nhorizon = 1e9"))
+    out = tmp_path / "run"
+    assert cli.main(["tune", str(path), "--out", str(out), "--quiet"]) == cli.EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "tuning.horizon" in err and "trajectory-steps" in err, err
+    assert not out.exists() or not any(out.iterdir())
+
+
 # ----------------------------------------------------------------------------- parametrisation
 
 def test_constraints_hold_for_any_coordinates():
@@ -315,6 +355,9 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     # fd: 3 rollouts per sample, plus the initial gains on the same batch (region-keeping reference)
     assert [h["rollouts"] for h in history] == [2 * 3 + 2] * 2 and [h["estimator"] for h in history] == ["fd"] * 2
     assert s["iterations"] == 2 and s["rollouts"] == 16 and s["random_search"]["candidates"] == 16 // 2
+    w = tu.work.estimate(load_config(path), load_config(path).extra["tuning"])  # the size estimate counts the same
+    assert w.per_iteration * 2 == s["rollouts"] and w.training_steps == 200 and w.held_out == 3 * 3 * 200
+    assert any(n.startswith("tuning: ~") and "trajectory-steps" in n for n in s["notes"])
     # the paired difference and its Student-t interval, recomputed from the per-trajectory costs
     paired = s["held_out"]["paired"]["tuned"]["cost"]
     per = s["held_out"]["per_trajectory"]

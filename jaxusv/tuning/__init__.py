@@ -10,11 +10,12 @@ Modules, by role:
 - :mod:`.estimators`: reverse / forward / fd / es gradients, ``auto`` with the explosion test;
 - :mod:`.loop`: the projected optax loop, region keeping; :mod:`.checkpoint`: checkpoint and resume;
 - :mod:`.evaluation`: random search and the held-out comparison; :mod:`.heldout`: held-out through the Monte Carlo engine;
+- :mod:`.work`: the size of a run, estimated and bounded before anything compiles;
 - :mod:`.outputs`: tuned gains as TOML; :mod:`.plots`, :mod:`.cli` (``jaxusv tune``).
 """
 from __future__ import annotations
 
-from . import estimators, heldout
+from . import estimators, heldout, work
 from .barrier import Barrier, eps_barrier
 from .checkpoint import load_checkpoint, save_checkpoint
 from .estimators import FORWARD_MAX, check, evaluate_gradient, pathwise_mode

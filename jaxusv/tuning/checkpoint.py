@@ -20,7 +20,7 @@ from .space import coordinates, free_names
 
 FORMAT = 2
 #: Keys that may change between a checkpoint and its resume.
-RESUMABLE = ("iterations", "checkpoint_every")
+RESUMABLE = ("iterations", "checkpoint_every", "max_steps")
 
 
 def fingerprint(cfg: Config) -> str:

@@ -59,6 +59,7 @@ class _Keys:
     random_search: bool = True
     random_search_range: float = _opt(3.0, positive=True)
     allow_continuous: bool = False
+    max_steps: float = _opt(1e11, positive=True)               # trajectory-steps a run may take (.work)
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,9 @@ class Tuning(_Keys):
             from .space import space
 
             space(cfg, self)  # initial values inside the feasible box
+        from .work import check_work
+
+        check_work(cfg, self)  # what cannot finish or fit is refused before anything compiles
 
     def to_dict(self) -> dict:
         out = {"free": list(self.free)}
