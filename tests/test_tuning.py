@@ -357,7 +357,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     assert s["iterations"] == 2 and s["rollouts"] == 16 and s["random_search"]["candidates"] == 16 // 2
     w = tu.work.estimate(load_config(path), load_config(path).extra["tuning"])  # the size estimate counts the same
     assert w.per_iteration * 2 == s["rollouts"] and w.training_steps == 200 and w.held_out == 3 * 3 * 200
-    assert any(n.startswith("tuning: ~") and "trajectory-steps" in n for n in s["notes"])
+    assert s["work_estimate"]["per_iteration"] == w.per_iteration and s["work_estimate"]["total"] == w.total
     # the paired difference and its Student-t interval, recomputed from the per-trajectory costs
     paired = s["held_out"]["paired"]["tuned"]["cost"]
     per = s["held_out"]["per_trajectory"]

@@ -79,8 +79,9 @@ def run(cfg: Config, out, resume: bool = False, force: bool = False, quiet: bool
     io.write_json(out / "config.json", cfg.raw)  # on resume: with any --set changes (e.g. more iterations)
     pb = tu.problem(cfg)
     tc = pb.tc
+    work = tu.work.estimate(cfg, tc)  # refused in Tuning.check if it cannot finish or fit
     if not quiet:
-        for note in pb.notes:
+        for note in pb.notes + (f"tuning: {work.describe()}",):
             print(note, flush=True)
     t_start = time.perf_counter()
     try:
@@ -145,7 +146,7 @@ def run(cfg: Config, out, resume: bool = False, force: bool = False, quiet: bool
                   "eps_max": pb.space.eps_max if np.isfinite(pb.space.eps_max) else None},
         "initial_gains": tu.gains_dict(pb.space, pb.base.gains, pb.space.z_config), "tuned_gains": res.gains,
         "start_gains": tu.gains_dict(pb.space, pb.base.gains, pb.space.z0),
-        "iterations": len(walls), "rollouts": budget,
+        "iterations": len(walls), "rollouts": budget, "work_estimate": {**work._asdict(), "total": work.total},
         "timing": {"loop_wall_s": res.wall_s, "total_wall_s": time.perf_counter() - t_start,
                    "first_iteration_s": walls[0] if walls else None,
                    "median_iteration_s": float(np.median(walls[1:])) if len(walls) > 1 else None},

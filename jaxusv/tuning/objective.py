@@ -136,9 +136,6 @@ def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1) -> Pro
         notes = (f"tuning: initial eps = {e0:g} lies above the reference-speed barrier "
                  f"{tc.barrier_margin:g} x {barrier.eps_max:.4g}; starting on it, eps = {e0 * math.exp(sp.z0.eps):.4g} "
                  f"(docs/TUNING.md; tuning.barrier = false to switch it off)",)
-    from .work import estimate
-
-    notes += (f"tuning: {estimate(cfg, tc).describe()}",)
     return Problem(cfg, tc, sp, base, s, wt, seed, barrier, notes)
 
 
