@@ -103,3 +103,92 @@ def control(law_name: str, eta0_fn: Callable, vessel: VesselParams, traj: Trajec
     """:func:`law` with (3,), (3,), (8,) arrays in and out."""
     out = law(law_name, eta0_fn, vessel, traj, region, gains, t, eta, nu, theta_hat)
     return LawOutput(*(vec.stack(x) for x in out))
+
+
+# --------------------------------------------------------------------------- a user's own law
+
+class LawContext(NamedTuple):
+    """What a user law ``law_fn(ctx, t, eta, nu, theta_hat)`` sees besides the state.
+
+    The run's numbers, vectors as (3,) / (8,) arrays (batched or differentiated like the
+    built-in laws' when the rollout is vmapped or differentiated).  ``eta0(t, eta)`` is the
+    region centre [x0, y0, psi0] (3,) of the run's trajectory (docs/MODEL.md §3; the LOS yaw
+    depends on ``eta``), with the trajectory parameters bound.
+    """
+
+    vessel: VesselParams        # 23 scalars (docs/MODEL.md §1)
+    trajectory: TrajectoryParams
+    region: RegionParams        # radius, yaw_bound, scaling (3,)
+    gains: Gains                # the config's [controller] gains (K_s resolved, R7)
+    eta0: Callable              # eta0(t, eta (3,)) -> (3,)
+
+
+def _arrays(tree):
+    """Every tuple-of-components leaf (the layout inside the scan) as one array."""
+    return jax.tree_util.tree_map(lambda x: vec.stack(x) if type(x) is tuple else x, tree,
+                                  is_leaf=lambda x: type(x) is tuple)
+
+
+def user_law(law_fn: Callable) -> Callable:
+    """A user's ``law_fn(ctx: LawContext, t, eta (3,), nu (3,), theta_hat (8,)) ->
+    (tau (3,), theta_hat_dot (8,))`` as a law with :func:`law`'s signature and output.
+
+    ``tau`` is the commanded input [N, N, N m] (the actuator lag, R14, and a sampled mode, R13,
+    act on it as on the built-in laws'; no saturation is added); ``theta_hat_dot`` the rate of
+    the 8 adaptive parameters the rollout integrates (zeros if the law adapts nothing).
+    ``delta_eta`` of the output is the region error of the state, as for the built-in laws."""
+    def f(eta0_fn, vessel, traj, region, gains, t, eta, nu, theta_hat) -> LawOutput:
+        eta = vec.of(eta, 3)
+        dtype = jnp.result_type(eta[0])
+        eta0 = lambda t_, e_: vec.stack(vec.of(eta0_fn(traj, t_, vec.of(e_, 3)), 3))
+        ctx = LawContext(_arrays(vessel), _arrays(traj), _arrays(region), _arrays(gains), eta0)
+        tau, theta_hat_dot = law_fn(ctx, t, vec.stack(eta), vec.stack(vec.of(nu, 3)), vec.stack(vec.of(theta_hat, 8)))
+        tau, theta_hat_dot = jnp.asarray(tau, dtype), jnp.asarray(theta_hat_dot, dtype)
+        return LawOutput(vec.of(tau, 3), vec.of(theta_hat_dot, 8), rg.delta_eta(eta, eta0_fn(traj, t, eta)))
+    return f
+
+
+def _describe(x) -> str:
+    leaves = jax.tree_util.tree_leaves(x)
+    return ", ".join(f"{tuple(l.shape)} {l.dtype}" for l in leaves) or "nothing"
+
+
+def check_user(law_fn: Callable, eta0_fn: Callable, vessel, traj, region, gains, dtype) -> None:
+    """Refuse a ``law_fn`` that does not return ``(tau (3,), theta_hat_dot (8,))`` of floats, with
+    a one-line message naming ``law_fn`` and what it returned (checked once, by abstract
+    evaluation: nothing runs).  ``vessel`` ... ``gains``: the run's parameters (any leaves)."""
+    spec = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), dtype)
+    t, e3, e8 = jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((3,), dtype), jax.ShapeDtypeStruct((8,), dtype)
+    args = jax.tree_util.tree_map(spec, (vessel, traj, region, gains))
+    name = jnp.dtype(dtype).name
+
+    def call(vessel, traj, region, gains, t, eta, nu, theta_hat):
+        eta0 = lambda t_, e_: vec.stack(vec.of(eta0_fn(traj, t_, vec.of(e_, 3)), 3))
+        return law_fn(LawContext(vessel, traj, region, gains, eta0), t, eta, nu, theta_hat)
+
+    try:
+        out = jax.eval_shape(call, *args, t, e3, e3, e8)
+    except Exception as e:  # the user's code: say where it failed, keep JAX's reason
+        raise TypeError(f"law_fn: calling it as law_fn(LawContext, t: () {name}, eta: (3,) {name}, nu: (3,) {name}, "
+                        f"theta_hat: (8,) {name}) failed: {type(e).__name__}: {e}") from e
+    if not (isinstance(out, (tuple, list)) and len(out) == 2):
+        raise TypeError(f"law_fn: must return a pair (tau (3,), theta_hat_dot (8,)), got {_describe(out)}")
+    for what, x, n in (("tau", out[0], 3), ("theta_hat_dot", out[1], 8)):
+        try:
+            x = jax.eval_shape(jnp.asarray, x)
+        except Exception:  # a ragged or non-numeric value
+            raise TypeError(f"law_fn: {what} must be a ({n},) array, got {_describe(x)}") from None
+        if x.shape != (n,):
+            raise TypeError(f"law_fn: {what} must be a ({n},) array, got {_describe(x)}")
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            raise TypeError(f"law_fn: {what} must be floating-point, got {x.dtype} "
+                            f"(write 0.0, not 0, or cast with jnp.asarray(..., float))")
+
+
+def resolve(law_name: str, law_fn: Callable | None = None) -> Callable:
+    """The law with :func:`law`'s signature less its name: a built-in one, or the user's ``law_fn``."""
+    if law_fn is not None:
+        return user_law(law_fn)
+    if law_name not in LAWS:
+        raise ValueError(f"unknown law {law_name!r}; allowed: {LAWS}")
+    return lambda *args: law(law_name, *args)

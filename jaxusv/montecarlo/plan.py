@@ -8,7 +8,7 @@ import itertools
 import json
 import math
 from dataclasses import dataclass
-from typing import Mapping, NamedTuple, Optional
+from typing import Callable, Mapping, NamedTuple, Optional
 
 import numpy as np
 
@@ -187,16 +187,33 @@ def _check_stability(mc: MonteCarlo, base: Config, sets: list, spreads: np.ndarr
                     f"with gain set {gs.index}; largest stable period = {max_period:.6g} s", key=where)
 
 
-def fingerprint(cfg: Config, chunk_size: int) -> str:
+def fingerprint(cfg: Config, chunk_size: int, law_fn: Optional[Callable] = None) -> str:
+    """The identity of a run's results; a user law (not a config key) enters by its qualified name,
+    so resuming a user-law run without it, or with another, is refused."""
     from .. import __version__
 
-    blob = json.dumps({"config": cfg.to_dict(), "chunk_size": chunk_size, "version": __version__},
-                      sort_keys=True, default=str)
+    run = {"config": cfg.to_dict(), "chunk_size": chunk_size, "version": __version__}
+    if law_fn is not None:
+        run["law_fn"] = f"{getattr(law_fn, '__module__', '')}.{getattr(law_fn, '__qualname__', repr(law_fn))}"
+    blob = json.dumps(run, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None) -> Plan:
-    """Validate and lay out a Monte Carlo run (no computation)."""
+def _user_laws(mc: MonteCarlo, sets: list) -> list:
+    """The one law of a run with a user ``law_fn``: "user"; config keys naming laws are refused."""
+    if mc.laws is not None:
+        raise ConfigError(f"montecarlo.laws: {list(mc.laws)} cannot be run with a law_fn (the user law replaces "
+                          "controller.law); leave montecarlo.laws out", key="montecarlo.laws")
+    named = next((gs for gs in sets if gs.law is not None), None)
+    if named is not None:
+        where = "montecarlo.grid.law" if named.source.startswith("montecarlo.grid") else f"{named.source}.law"
+        raise ConfigError(f"{where}: a gain set cannot name a law when a law_fn is given", key=where)
+    return ["user"]
+
+
+def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None, law_fn: Optional[Callable] = None) -> Plan:
+    """Validate and lay out a Monte Carlo run (no computation); ``law_fn``: a user law
+    (:func:`jaxusv.model.control.user_law`) run in place of ``controller.law``, under the name "user"."""
     mc = mc if mc is not None else cfg.extra.get("montecarlo", MonteCarlo())
     base = _base_config(cfg)
     n_sets = len(mc.gains) + (math.prod(len(v) for v in mc.grid.values()) if mc.grid else 0)
@@ -208,7 +225,10 @@ def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None) -> Plan:
     spreads = mc.level_spreads()
     _check_stability(mc, base, sets, spreads)
 
-    laws = list(mc.laws) if mc.laws is not None else [base.controller.law]
+    if law_fn is not None:
+        laws = _user_laws(mc, sets)
+    else:
+        laws = list(mc.laws) if mc.laws is not None else [base.controller.law]
     for gs in sets:
         if gs.law is not None and gs.law not in laws:
             laws.append(gs.law)
@@ -231,8 +251,11 @@ def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None) -> Plan:
         if n > MAX_TRAJECTORIES:
             raise ConfigError(f"montecarlo: {n} trajectories for law {law!r}; at most {MAX_TRAJECTORIES}",
                               key="montecarlo")
-        s = scenario_settings(dataclasses.replace(base, controller=dataclasses.replace(base.controller, law=law)),
-                              record=False)
+        if law_fn is not None:
+            s = scenario_settings(base, law_fn=law_fn, record=False)
+        else:
+            s = scenario_settings(dataclasses.replace(base, controller=dataclasses.replace(base.controller, law=law)),
+                                  record=False)
         per_trajectory = _carry_bytes(s)
         if mc.lane * per_trajectory > MAX_BLOCK_BYTES:
             raise ConfigError(f"montecarlo.lane: {mc.lane} trajectories per block need at least "
@@ -245,5 +268,6 @@ def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None) -> Plan:
         raise ConfigError(f"montecarlo.record: {mc.record} exceeds the {n_min} trajectories of a law",
                           key="montecarlo.record")
     seed = mc.seed if mc.seed is not None else base.simulation.seed
-    return Plan(cfg, mc, seed, spreads, plans, scenario_params(base), chunk, mc.record, fingerprint(cfg, chunk))
+    return Plan(cfg, mc, seed, spreads, plans, scenario_params(base), chunk, mc.record,
+                fingerprint(cfg, chunk, law_fn))
 

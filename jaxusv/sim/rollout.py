@@ -14,6 +14,10 @@ k = 0, record_every, 2 record_every, ..., up to N.  The scan runs in blocks of
 ``block_steps`` steps, the unit of reverse-mode rematerialisation.  With
 ``integrator="adaptive"`` step k is the hold interval [t_k, t_k+1) of the wave force,
 integrated in substeps, and the metrics are integrals over the substeps.
+
+The law is RC, NTTC or the user's ``Settings.law_fn`` (:func:`jaxusv.model.control.user_law`:
+``law_fn(ctx, t, eta, nu, theta_hat) -> (tau, theta_hat_dot)``), evaluated where the built-in
+ones are, in every mode.
 """
 from __future__ import annotations
 
@@ -32,7 +36,8 @@ from ..model import rng
 from ..model import trajectory as tj
 from ..model import vec
 from ..model import waves as wv
-from ..model.control import Gains, law, reference_velocity
+from ..model.control import Gains, reference_velocity
+from ..model.control import resolve as resolve_law
 from ..model.region import RegionParams
 from ..model.trajectory import TrajectoryParams
 from ..model.vessel import VesselParams, coriolis_times, damping_times, eta_dot, solve_mass
@@ -42,7 +47,8 @@ from ..model.vessel import VesselParams, coriolis_times, damping_times, eta_dot,
 class Settings:
     """Static settings: anything that changes shapes, branches or step counts."""
 
-    law: str = "nttc"                # "nttc" | "rc"
+    law: str = "nttc"                # "nttc" | "rc" | "user" (exactly when law_fn is given)
+    law_fn: Optional[Callable] = None  # user law_fn(ctx, t, eta, nu, theta_hat) (model.control.user_law)
     trajectory: str = "paper"        # "paper" | "line"
     curve_yaw: str = "tangent"       # "tangent" | "printed" (R4)
     trajectory_fn: Optional[Callable] = None  # user eta0(params, t, eta); overrides ``trajectory``
@@ -87,8 +93,17 @@ class Settings:
     def controller(self) -> adaptive.Controller:
         return adaptive.Controller(rtol=self.rtol, atol=self.atol, max_substeps=self.max_substeps)
 
+    def __post_init__(self):
+        if (self.law == "user") != (self.law_fn is not None):
+            raise ValueError(f'law = "user" goes with a law_fn and only with one (law = {self.law!r}, '
+                             f"law_fn = {self.law_fn!r})")
+
     def eta0_fn(self):
         return tj.resolve(self.trajectory, self.curve_yaw, self.trajectory_fn)
+
+    def law_impl(self):
+        """The control law, :func:`jaxusv.model.control.law`'s signature less the name."""
+        return resolve_law(self.law, self.law_fn)
 
 
 def integration(cfg) -> dict:
@@ -163,8 +178,8 @@ def _components(params: Params) -> Params:
 
 
 def _law(s: Settings, p: Params, t, plant: Plant):
-    return law(s.law, s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains,
-               t, plant.eta, plant.nu, plant.theta_hat)
+    return s.law_impl()(s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains, t, plant.eta, plant.nu,
+                        plant.theta_hat)
 
 
 def _applied(s: Settings, p: Params, plant: Plant, tau_cmd):

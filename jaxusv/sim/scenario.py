@@ -13,6 +13,7 @@ from ..model import trajectory as tj
 from ..model import vessel as vs
 from ..config import Config, ConfigError
 from ..model.control import Gains
+from ..model.control import check_user as check_user_law
 from ..model.region import RegionParams
 from .rollout import InitialState, Params, Settings, integration
 from ..model.trajectory import TrajectoryParams
@@ -30,14 +31,22 @@ def check_precision(precision: str) -> None:
             key="simulation.precision")
 
 
-def settings(cfg: Config, trajectory_fn: Optional[Callable] = None, record: bool = True,
-             wave_hold: int = 1) -> Settings:
+def settings(cfg: Config, trajectory_fn: Optional[Callable] = None, law_fn: Optional[Callable] = None, *,
+             record: bool = True, wave_hold: int = 1) -> Settings:
+    """The static settings of ``cfg``; a user ``trajectory_fn`` / ``law_fn`` replaces the config's
+    trajectory kind / ``controller.law`` (the law is then named ``"user"``), each checked once here."""
     sim, ctl = cfg.simulation, cfg.controller
     check_precision(sim.precision)
+    if trajectory_fn is not None or law_fn is not None:
+        p, dtype = params(cfg), jnp.dtype(sim.precision)
     if trajectory_fn is not None:
-        tj.check_user(trajectory_fn, params(cfg).trajectory, jnp.dtype(sim.precision))
+        tj.check_user(trajectory_fn, p.trajectory, dtype)
+    if law_fn is not None:
+        eta0_fn = tj.resolve(cfg.trajectory.kind, cfg.trajectory.curve_yaw, trajectory_fn)
+        check_user_law(law_fn, eta0_fn, p.vessel, p.trajectory, p.region, p.gains, dtype)
     return Settings(
-        law=ctl.law,
+        law="user" if law_fn is not None else ctl.law,
+        law_fn=law_fn,
         trajectory=cfg.trajectory.kind,
         curve_yaw=cfg.trajectory.curve_yaw,
         trajectory_fn=trajectory_fn,
@@ -112,6 +121,7 @@ def params(cfg: Config) -> Params:
     )
 
 
-def build(cfg: Config, trajectory_fn: Optional[Callable] = None, record: bool = True):
-    """(Settings, Params) for one config."""
-    return settings(cfg, trajectory_fn, record), params(cfg)
+def build(cfg: Config, trajectory_fn: Optional[Callable] = None, record: bool = True, *,
+          law_fn: Optional[Callable] = None):
+    """(Settings, Params) for one config (``trajectory_fn``, ``law_fn``: see :func:`settings`)."""
+    return settings(cfg, trajectory_fn, law_fn, record=record), params(cfg)

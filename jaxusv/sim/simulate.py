@@ -39,6 +39,7 @@ class Result:
     seeds: list
     wall_time_s: float      # compile + run
     compile_time_s: float = float("nan")
+    law: str = ""           # the law that ran: controller.law, or "user" for a law_fn
 
     def __getitem__(self, name):
         return self.record[name] if name in self.record else self.metrics[name]
@@ -57,16 +58,19 @@ class Result:
 
 
 def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Optional[Callable] = None,
-             record: bool = True) -> Result:
+             law_fn: Optional[Callable] = None, record: bool = True) -> Result:
     """Run one config (a :class:`Config`, a TOML path, a dict, or None for the defaults).
 
     ``changes`` applies ``{"section.key": value}`` overrides; ``trajectory_fn`` is an
-    optional user trajectory ``eta0(TrajectoryParams, t, eta) -> (3,)``.
+    optional user trajectory ``eta0(TrajectoryParams, t, eta) -> (3,)``; ``law_fn`` an
+    optional user control law in place of ``controller.law``,
+    ``law_fn(ctx, t, eta (3,), nu (3,), theta_hat (8,)) -> (tau (3,), theta_hat_dot (8,))``
+    with ``ctx`` a :class:`jaxusv.model.control.LawContext` (``Result.law`` is then ``"user"``).
     """
     cfg = config if isinstance(config, Config) else load_config(config)
     if changes:
         cfg = cfg.updated(changes)
-    settings, params = build(cfg, trajectory_fn, record)
+    settings, params = build(cfg, trajectory_fn, record, law_fn=law_fn)
     check_size(settings)
     seed = cfg.simulation.seed
     key = trajectory_key(seed, 0)
@@ -77,4 +81,4 @@ def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Opti
     wall = time.perf_counter() - start
     metrics = {k: np.asarray(v)[None] for k, v in out.metrics._asdict().items()}
     rec = {k: np.asarray(v)[None] for k, v in out.record._asdict().items()} if record else {}
-    return Result(cfg, metrics, rec, [seed], wall, compiled_at - start)
+    return Result(cfg, metrics, rec, [seed], wall, compiled_at - start, settings.law)
