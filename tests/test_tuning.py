@@ -2,6 +2,7 @@
 region keeping, reach), step-size independence of the cost, and ``jaxusv tune`` end to end (short horizons).
 
 Loop tests replace the estimator with a fake (``fake`` fixture: monkeypatched, no rollout)."""
+import dataclasses
 import json
 import os
 import tomllib
@@ -314,6 +315,38 @@ def test_cost_and_gradient_converge_when_dt_halves():
     assert abs(b["cost"] / a["cost"] - 1) < 0.01
     assert np.linalg.norm(b["grad"] - a["grad"]) < 0.01 * np.linalg.norm(a["grad"])
     np.testing.assert_allclose(b["grad"], a["grad"], rtol=0.01, atol=0.01 * np.abs(a["grad"]).max())
+
+
+# ----------------------------------------------------------------------------- gradients inside the barrier (issue 12)
+
+#: The Table 2 scenario as tuned (sweeps/tune_nttc_waves.toml: waves, sampled at 200 Hz, the paper's initial
+#: state, eps started on the barrier) over the sweep's 60 s training horizon, one trajectory; K_s above its
+#: bound so that every difference is central.  The cost is compilation (reverse, forward, fd: ~150 s on the
+#: loaded 2-core machine, of which the 60 s rollouts are a few seconds), so a shorter horizon would not help.
+BARRIER_60S = {"tuning.seeds_per_iteration": 1, "tuning.ks": [0.3, 0.3, 6.0]}
+
+
+def test_pathwise_and_fd_gradients_agree_inside_the_barrier():
+    """Reverse and forward mode agree to round-off; central differences at h and h/4 (h = 1e-4 in log-gain)
+    agree with them in every coordinate where the two quotients agree with each other (no jump of
+    sign(delta_eta) or kink of a saturation straddled within +-h: tests/test_gradients.py)."""
+    pb = tu.problem(load_config(os.path.join(SWEEPS, "tune_nttc_waves.toml"), BARRIER_60S))
+    assert pb.settings.t_final == 60.0 and pb.settings.sampling == "sampled" and pb.settings.waves
+    z = pb.space.z0
+    assert pb.barrier is not None and float(pb.base.gains.eps) * np.exp(float(z.eps)) < pb.barrier.eps_max
+    smp = tu.training_samples(pb, 0)
+    grad = lambda p, mode: (lambda o: (o, tu.flat(o["grad"])))(tu.evaluate_gradient(p, z, smp, mode))
+    fd_at = lambda h: grad(dataclasses.replace(pb, tc=dataclasses.replace(pb.tc, fd_step=h)), "fd")[1]
+    (rev, r), (fwd, f) = grad(pb, "reverse"), grad(pb, "forward")
+    assert rev["fallback_reason"] is None and rev["explosion_ratio"] < pb.tc.explosion_ratio  # nothing explodes
+    assert rev["cost"] == pytest.approx(fwd["cost"], rel=1e-13)
+    scale = np.abs(r).max()
+    np.testing.assert_allclose(r, f, rtol=1e-10, atol=1e-12 * scale)
+    q, q4 = fd_at(1e-4), fd_at(2.5e-5)
+    smooth = np.isclose(q, q4, rtol=1e-4, atol=1e-6 * scale)
+    assert smooth.sum() >= 4, (pb.space.labels, q, q4)  # measured: 4 of the 7 (eps, beta_r, ks_r straddle)
+    np.testing.assert_allclose(q[smooth], r[smooth], rtol=1e-4, atol=1e-6 * scale)
+    assert np.all(np.abs(r[smooth]) > 1e-8 * scale)  # real derivatives, not zeros on both sides
 
 
 # ----------------------------------------------------------------------------- CLI
