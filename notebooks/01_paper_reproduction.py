@@ -21,6 +21,11 @@
 # Monte Carlo, the claims and the sensitivity study.
 #
 # **Size parameter**: `JAXUSV_NB_SIZE=small` (CI) shortens the horizons; the default `full` uses the paper's.
+#
+# **Integration modes** are named explicitly (`reproduce.MODES`), never left to the config's default: the calm
+# runs use fixed 5 ms RK4 steps (a converged 2000 s calm run is not affordable), and their input metrics are
+# *not converged* (docs/MODEL.md R15); the waves runs are converged (error-controlled Dormand–Prince 5(4)) in
+# the `full` size and fixed-step in `small`, to keep CI short. Every run prints its convergence status.
 
 # %%
 import jax
@@ -45,7 +50,10 @@ from jaxusv.model.vessel import theta_true
 
 SIZE = os.environ.get("JAXUSV_NB_SIZE", "full")
 size = reproduce.FULL if SIZE == "full" else reproduce.Size("small", 260.0, 40.0, 4, 4, 1, 4)
-print(f"size = {SIZE}: calm {size.calm_t_final:g} s, waves {size.waves_t_final:g} s")
+CALM_MODE = reproduce.FIGURE_MODES["calm"]
+WAVES_MODE = reproduce.FIGURE_MODES["waves"] if SIZE == "full" else "continuous_rk4"
+print(f"size = {SIZE}: calm {size.calm_t_final:g} s ({reproduce.MODE_LABEL[CALM_MODE]}), "
+      f"waves {size.waves_t_final:g} s ({reproduce.MODE_LABEL[WAVES_MODE]})")
 
 
 def show(fig, dpi=80):
@@ -62,11 +70,12 @@ def show(fig, dpi=80):
 # recording interval).  Each run takes a few seconds after compilation.
 
 # %%
-calm = {law: jaxusv.simulate(reproduce.scenario("calm", law, size=size)) for law in ("rc", "nttc")}
+calm = {law: jaxusv.simulate(reproduce.scenario("calm", law, CALM_MODE, size=size)) for law in ("rc", "nttc")}
 for law, res in calm.items():
     m = res.metrics
     print(f"{law.upper():4s} RMS tau = {np.round(m['rms_tau'][0], 3)}, in-region fraction "
-          f"{m['in_region_fraction'][0]:.3f}, wall {res.wall_time_s:.1f} s")
+          f"{m['in_region_fraction'][0]:.3f}, wall {res.wall_time_s:.1f} s; input metrics "
+          f"{reproduce.run_status(res)['status']} ({reproduce.MODE_LABEL[CALM_MODE]})")
 
 # %%
 show(plots.trajectory_zooms(calm["rc"], "RC", title="Figure 4 analogue: RC, calm"))
@@ -114,18 +123,24 @@ display(Markdown("\n".join(rows)))
 # ## Waves (Figures 13–18, Table 2)
 
 # %%
-waves = {law: jaxusv.simulate(reproduce.scenario("waves", law, size=size)) for law in ("rc", "nttc")}
+waves = {law: jaxusv.simulate(reproduce.scenario("waves", law, WAVES_MODE, size=size)) for law in ("rc", "nttc")}
 for law, res in waves.items():
     show(plots.trajectory_snapshots(res, law.upper()))
     show(plots.pose_errors(res, law.upper()))
     show(plots.inputs(res, law.upper()))
 
 # %%
-rows = ["| law | source | τu [N] | τv [N] | τr [N m] |", "|---|---|---|---|---|"]
+# %% [markdown]
+# Table 2 compares RMS inputs, which depend on how the run was integrated: in continuous mode fixed 5 ms RK4
+# steps do not resolve the fast, saturation-bounded mode of the approach (R15) and overstate τv and τr by tens
+# of per cent. Only converged values (the `full` size here, or `jaxusv reproduce`) are the model's numbers.
+
+# %%
+rows = ["| law | source | mode | τu [N] | τv [N] | τr [N m] | input metrics |", "|---|---|---|---|---|---|---|"]
 for law, res in waves.items():
-    rows.append(f"| {law.upper()} | paper | " + " | ".join(f"{x:.2f}" for x in reproduce.PAPER_TABLE2[law]) + " |")
-    rows.append(f"| {law.upper()} | this run (seed 0, {size.waves_t_final:g} s) | "
-                + " | ".join(f"{x:.2f}" for x in res.metrics["rms_tau"][0]) + " |")
+    rows.append(f"| {law.upper()} | paper | | " + " | ".join(f"{x:.2f}" for x in reproduce.PAPER_TABLE2[law]) + " | |")
+    rows.append(f"| {law.upper()} | this run (seed 0, {size.waves_t_final:g} s) | {reproduce.MODE_LABEL[WAVES_MODE]} | "
+                + " | ".join(f"{x:.2f}" for x in res.metrics["rms_tau"][0]) + f" | {reproduce.run_status(res)['status']} |")
 display(Markdown("\n".join(rows)))
 
 # %% [markdown]
@@ -137,7 +152,7 @@ display(Markdown("\n".join(rows)))
 # Doubling `K_s` halves it, inside (the numbers are printed below).
 
 # %%
-base = reproduce.scenario("waves", "nttc", size=size)
+base = reproduce.scenario("waves", "nttc", WAVES_MODE, size=size)
 kb = base.controller.ks_bound(base.region)
 ks2 = jaxusv.simulate(base, changes={"controller.ks": [2 * k for k in kb]})
 runs = {"RC": waves["rc"], "NTTC": waves["nttc"], "NTTC 2×K_s": ks2}

@@ -56,36 +56,61 @@ def test_quick_writes_every_output(quick_dir):
 def test_quick_table2(quick_dir):
     t2 = json.loads((quick_dir / "table2.json").read_text())
     assert t2["paper"] == {"rc": [6.41, 3.71, 1.26], "nttc": [4.65, 3.45, 1.14]}
-    assert set(t2["modes"]) == {"continuous", "sampled"}
+    assert set(t2["modes"]) == {"converged", "continuous_rk4", "sampled"}
+    q = reproduce.QUICK
     for mode, e in t2["modes"].items():
         assert e["engine"] == "jaxusv.montecarlo.run"
+        assert e["changes"] == reproduce.MODES[mode]  # the integrator is named, never the default
         for law in ("rc", "nttc"):
             d = e["laws"][law]
-            assert d["n_seeds"] == reproduce.QUICK.mc_seeds and d["n_diverged"] == 0
-            assert len(d["study"]) == reproduce.QUICK.levels
-            assert [r["dt"] for r in d["study"]] == [0.005 / 2**j for j in range(reproduce.QUICK.levels)]
+            assert d["n_seeds"] == (q.converged_seeds if mode == "converged" else q.mc_seeds) and d["n_diverged"] == 0
             assert np.all(np.isfinite(d["single_seed"])) and np.all(np.isfinite(d["mc_rms_tau"]["mean"]))
             # Monte Carlo trajectory 0 has the single run's sea; vmapped arithmetic differs in the last
             # bits, which the saturated law amplifies (docs/ARCHITECTURE.md), so only close, not equal.
             np.testing.assert_allclose(d["mc_seed0_rms_tau"], d["single_seed"], rtol=0.05)
             assert d["mc_rms_tau"]["n"] == [d["n_seeds"] - d["n_diverged"]] * 3  # the CI is over the kept seeds
+            if mode in reproduce.STUDY_MODES:
+                assert [r["dt"] for r in d["study"]] == [0.005 / 2**j for j in range(q.levels)]
+            else:
+                assert d["study"] is None
         # NTTC - RC is paired over the same seas: the mean difference is the difference of the means
         p = e["paired_nttc_minus_rc"]
-        assert p["n"] == reproduce.QUICK.mc_seeds
-        for q, k in (("rms_tau", "mc_rms_tau"), ("tau_total_variation", "mc_tv")):
+        assert p["n"] == e["laws"]["rc"]["n_seeds"]
+        for qty, k in (("rms_tau", "mc_rms_tau"), ("tau_total_variation", "mc_tv")):
             diff = np.subtract(e["laws"]["nttc"][k]["mean"], e["laws"]["rc"][k]["mean"])
-            np.testing.assert_allclose(p[q]["mean"], diff, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(p[qty]["mean"], diff, rtol=1e-9, atol=1e-12)
+    # each mode's convergence status is the run's own: error-controlled, or fixed steps that the
+    # fast-mode criterion (R15) flags in continuous mode, and that it cannot judge in sampled mode
+    statuses = {m: {(e["laws"][l]["single_seed_status"], e["laws"][l]["mc_status"]) for l in ("rc", "nttc")}
+                for m, e in t2["modes"].items()}
+    assert statuses == {"converged": {("converged", "converged")},
+                        "continuous_rk4": {("not converged", "not converged")},
+                        "sampled": {("not checked", "not checked")}}
+    conv = t2["modes"]["converged"]["laws"]["nttc"]["mc_convergence"]
+    assert conv["integrator"] == "adaptive" and conv["intervals_capped"] == 0 and conv["steps_accepted"] > 0
+    # converged and fixed-step continuous runs of the same sea differ by far more than run-to-run noise (R15)
+    for law in ("rc", "nttc"):
+        a, b = (np.asarray(t2["modes"][m]["laws"][law]["single_seed"]) for m in ("converged", "continuous_rk4"))
+        assert np.max(np.abs(a / b - 1)) > 0.02
     md = (quick_dir / "table2.md").read_text()
     assert "6.41" in md and "Step-size study" in md and "Quick run" in md
+    for e in t2["modes"].values():
+        assert e["label"] in md
+    assert "not converged: seed 0 off the converged run by" in md and "simulation.integrator = adaptive" in md
 
 
 def test_quick_single_seed_matches_simulate(quick_dir):
-    # table2's single-seed continuous values equal the waves figure run (jaxusv simulate).
+    # table2's single-seed values are those of `jaxusv simulate` in each mode: the converged ones are
+    # the waves figure runs (whose summary.json says how they were integrated), the fixed-step ones
+    # the first level of the study, a separate run of the same config
     t2 = json.loads((quick_dir / "table2.json").read_text())
     for law in ("rc", "nttc"):
         s = json.loads((quick_dir / "runs" / f"waves_{law}" / "summary.json").read_text())
-        np.testing.assert_allclose(t2["modes"]["continuous"]["laws"][law]["single_seed"],
+        assert s["convergence"]["status"] == "converged" and s["convergence"]["integrator"] == "adaptive"
+        np.testing.assert_allclose(t2["modes"]["converged"]["laws"][law]["single_seed"],
                                    s["trajectories"][0]["rms_tau"], rtol=1e-12)
+        calm = json.loads((quick_dir / "runs" / f"calm_{law}" / "summary.json").read_text())
+        assert calm["convergence"]["integrator"] == "rk4" and calm["convergence"]["status"] == "not converged"
 
 
 def test_quick_claims_and_sensitivity(quick_dir):
@@ -102,19 +127,32 @@ def test_quick_claims_and_sensitivity(quick_dir):
     keys = {a["key"] for a in sj["alternatives"]}
     assert {"R3_phase200", "R4_printed", "R7_ks2x", "R8_sigma3_05R", "R9_theta_true", "R11_q_dt",
             "R1_skjetne2004"} <= keys
-    for mode in ("continuous", "sampled"):
+    assert set(sj["waves"]) == set(reproduce.SENSITIVITY_MODES)  # fixed-step only: converged costs ~100x
+    for mode in reproduce.SENSITIVITY_MODES:
         assert "R7_ks2x" in sj["waves"][mode]["nttc"] and "R7_ks2x" not in sj["waves"][mode]["rc"]
         assert "R3_phase200" not in sj["waves"][mode]["rc"]  # curved part only: calm
     assert "R3_phase200" in sj["calm"]["rc"] and "R4_printed" in sj["calm"]["nttc"]
-    assert "Which gap matters" in (quick_dir / "sensitivity.md").read_text()
+    sens_md = (quick_dir / "sensitivity.md").read_text()
+    assert "Which gap matters" in sens_md and "not converged" in sens_md
+    # the reading of the paper: every Table 2 number is either reproduced or not, by the converged values
+    c10 = next(c for c in cl["claims"] if c["id"] == "C10")
+    rd = c10["reading"]
+    assert len(rd["reproduced"]) + len(rd["not_reproduced"]) == 6
+    t2 = json.loads((quick_dir / "table2.json").read_text())
+    for law, dof, measured, paper, rel in rd["reproduced"] + rd["not_reproduced"]:
+        i = ("τu", "τv", "τr").index(dof)
+        assert measured == t2["modes"]["converged"]["laws"][law]["mc_rms_tau"]["mean"][i]
+        assert paper == t2["paper"][law][i]
+        assert (abs(rel) <= 0.02) == ([law, dof, measured, paper, rel] in rd["reproduced"])
+    assert "Reading of the paper" in text
 
 
 def test_quick_switching_equilibrium(quick_dir):
     # M1: with 2 x the R7 bound, NTTC's position components rest near ln(1+omega)/K_s = 0.95 m, inside the circle.
     sj = json.loads((quick_dir / "sensitivity.json").read_text())
-    r = sj["waves"]["continuous"]["nttc"]["R7_ks2x"]["final_abs_delta_eta"]["mean"]
+    r = sj["waves"]["continuous_rk4"]["nttc"]["R7_ks2x"]["final_abs_delta_eta"]["mean"]
     assert r[0] == pytest.approx(0.95, rel=0.15) and r[1] == pytest.approx(0.95, rel=0.15)
-    base = sj["waves"]["continuous"]["nttc"]["baseline"]["final_distance"]["mean"]
+    base = sj["waves"]["continuous_rk4"]["nttc"]["baseline"]["final_distance"]["mean"]
     assert base == pytest.approx(2.0, abs=0.02)  # at the R7 bound: on the circle
 
 
@@ -123,6 +161,9 @@ def test_scenarios_are_the_sweep_files(tmp_path, monkeypatch):
         a = reproduce.scenario(name).to_dict()
         b = load_config(os.path.join(SWEEPS, path)).to_dict()
         assert a["simulation"].pop("record_every") < b["simulation"].pop("record_every")  # finer, for the figures
+        mode = reproduce.MODES[reproduce.FIGURE_MODES[name]]  # the integration mode, named explicitly
+        assert a["simulation"].pop("integrator") == mode["simulation.integrator"]
+        b["simulation"].pop("integrator")
         assert a == b, name
     # the numbers are read from the file, not kept beside it
     edited = tmp_path / "paper_waves.toml"
@@ -163,6 +204,7 @@ def test_cli_rejects_bad_sizes(tmp_path):
 
     assert main(["reproduce", "--quick", "--seeds", "1", "--out", str(tmp_path / "x")]) == 2
     assert main(["reproduce", "--quick", "--levels", "0", "--out", str(tmp_path / "y")]) == 2
+    assert main(["reproduce", "--quick", "--converged-seeds", "1", "--out", str(tmp_path / "w")]) == 2
     (tmp_path / "z").mkdir()
     (tmp_path / "z" / "f").write_text("x")
     assert main(["reproduce", "--quick", "--out", str(tmp_path / "z")]) == 2  # non-empty without --force

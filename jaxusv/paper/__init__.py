@@ -6,8 +6,10 @@ Writes into DIR:
   plus a few extra figures (``figures/extra_*.png``, ``figures/mc_*/``);
 - ``table2.md`` / ``table2.json``: Table 2 (RMS inputs, waves) of the paper next to
   this project's single-seed values and the Monte Carlo mean +- 95 % CI over wave
-  seeds, RC and NTTC, continuous controller and sampled at 200 Hz (R13), each with
-  its step-size study (:func:`jaxusv.sim.convergence.study`);
+  seeds, RC and NTTC, in three integration modes named explicitly (:data:`MODES`): the
+  continuous law converged (error-controlled, R15), the same law with fixed 5 ms RK4
+  steps (not converged), and the law sampled at 200 Hz (R13); every entry with its
+  convergence status, and the step-size studies (:func:`jaxusv.sim.convergence.study`);
 - ``claims.md`` / ``claims.json``: every claim of the paper (docs/MODEL.md §8) with the
   measured evidence and a verdict;
 - ``sensitivity.md`` / ``sensitivity.json``: how the Table 2 values (waves) and the
@@ -37,10 +39,12 @@ from .claims import build_claims
 from .fmt import mean_ci
 from .mechanisms import switching_equilibrium
 from .report import rewrite, run, write_reports
-from .scenarios import (DOF, FULL, LAWS, MODE_LABEL, MODES, PAPER_TABLE2, QUICK, SCENARIOS, SEGMENTS, Alternative,
-                        Size, alternatives, scenario)
+from .scenarios import (DOF, FIGURE_MODES, FULL, LAWS, MODE_LABEL, MODES, PAPER_TABLE2, QUICK, SCENARIOS, SEGMENTS,
+                        SENSITIVITY_MODES, STUDY_MODES, Alternative, Size, alternatives, scenario)
 from .segments import BAND, segment_stats
+from .tasks import run_status
 
 __all__ = ["figures", "FIGURES", "GALLERY", "make_figures", "build_claims", "mean_ci", "switching_equilibrium",
-           "rewrite", "run", "write_reports", "DOF", "FULL", "LAWS", "MODE_LABEL", "MODES", "PAPER_TABLE2", "QUICK",
-           "SCENARIOS", "SEGMENTS", "Alternative", "Size", "alternatives", "scenario", "BAND", "segment_stats"]
+           "rewrite", "run", "write_reports", "DOF", "FIGURE_MODES", "FULL", "LAWS", "MODE_LABEL", "MODES",
+           "PAPER_TABLE2", "QUICK", "SCENARIOS", "SEGMENTS", "SENSITIVITY_MODES", "STUDY_MODES", "Alternative", "Size",
+           "alternatives", "scenario", "BAND", "segment_stats", "run_status"]

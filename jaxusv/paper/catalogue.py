@@ -9,10 +9,10 @@ import numpy as np
 
 from .. import io
 from ..model.vessel import theta_true
-from ..sim.simulate import Result
 from . import figures as plots
 from .figures import PAPER_SNAPSHOTS, PAPER_ZOOMS
 from .mechanisms import switching_equilibrium
+from .scenarios import MODE_LABEL
 from .segments import BAND
 
 _SNAPSHOTS = ", ".join(f"{t:g}" for t in PAPER_SNAPSHOTS)
@@ -47,46 +47,52 @@ GALLERY = ("fig05_calm_nttc_trajectory.png", "fig09_calm_error_yaw.png", "fig17_
            "extra_waves_relative_position.png")
 
 
-def _input_note(res: Result) -> str:
-    """The line under an input figure's title: sampling mode, step and recording interval."""
-    c = res.config
+def mode_note(task: dict) -> str:
+    """A run's integration mode and convergence status (R15), e.g. "continuous, fixed step RK4 5 ms: not converged"."""
+    return f"{MODE_LABEL[task['mode']]}: {task['status']['status']}"
+
+
+def _input_note(task: dict) -> str:
+    """The line under an input figure's title: integration mode, convergence and recording interval."""
+    c = task["result"].config
     rec = c.simulation.record_every * c.simulation.dt
-    return (f"{c.controller.sampling} law, RK4 dt = {c.simulation.dt * 1e3:g} ms; plotted every {rec:g} s "
-            f"(step-level switching shows in the total variation, table2.md)")
+    return (f"{mode_note(task)}; plotted every {rec:g} s "
+            f"(switching between samples shows in the total variation, table2.md)")
 
 
 def make_figures(calm: dict, waves: dict, out: Path, dpi: int = 110, only=None) -> list:
     """Write every figure of :data:`FIGURES` (or those in ``only``) as PNG into ``out``; the paths."""
     cr, cn = calm["rc"]["result"], calm["nttc"]["result"]
     wr, wn = waves["rc"]["result"], waves["nttc"]["result"]
+    cm, wm = f" [{mode_note(calm['nttc'])}]", f" [{mode_note(waves['nttc'])}]"
     both_c = {"RC": cr, "NTTC": cn}
     ryaw_deg = math.degrees(wr.config.region.yaw_bound)
     figs = {
-        "fig04_calm_rc_trajectory.png": lambda: plots.trajectory_zooms(cr, "RC", title="Figure 4 analogue: RC, calm scenario"),
-        "fig05_calm_nttc_trajectory.png": lambda: plots.trajectory_zooms(cn, "NTTC", title="Figure 5 analogue: NTTC, calm scenario"),
-        "fig06_calm_yaw.png": lambda: plots.yaw(both_c, title="Figure 6 analogue: yaw and desired-yaw band (calm)"),
-        "fig07_calm_error_x.png": lambda: plots.error(both_c, 0, title="Figure 7 analogue: x error (calm; start clipped)"),
-        "fig08_calm_error_y.png": lambda: plots.error(both_c, 1, title="Figure 8 analogue: y error (calm; start clipped)"),
-        "fig09_calm_error_yaw.png": lambda: plots.error(both_c, 2, title="Figure 9 analogue: yaw error (calm; start clipped)"),
-        "fig10_calm_velocities.png": lambda: plots.velocities(both_c, title="Figure 10 analogue: velocities (calm)"),
-        "fig11_calm_rc_inputs.png": lambda: plots.inputs(cr, "RC", "Figure 11 analogue: RC inputs (calm)", _input_note(cr)),
-        "fig12_calm_nttc_inputs.png": lambda: plots.inputs(cn, "NTTC", "Figure 12 analogue: NTTC inputs (calm)", _input_note(cn)),
+        "fig04_calm_rc_trajectory.png": lambda: plots.trajectory_zooms(cr, "RC", title="Figure 4 analogue: RC, calm scenario" + cm),
+        "fig05_calm_nttc_trajectory.png": lambda: plots.trajectory_zooms(cn, "NTTC", title="Figure 5 analogue: NTTC, calm scenario" + cm),
+        "fig06_calm_yaw.png": lambda: plots.yaw(both_c, title="Figure 6 analogue: yaw and desired-yaw band (calm)" + cm),
+        "fig07_calm_error_x.png": lambda: plots.error(both_c, 0, title="Figure 7 analogue: x error (calm; start clipped)" + cm),
+        "fig08_calm_error_y.png": lambda: plots.error(both_c, 1, title="Figure 8 analogue: y error (calm; start clipped)" + cm),
+        "fig09_calm_error_yaw.png": lambda: plots.error(both_c, 2, title="Figure 9 analogue: yaw error (calm; start clipped)" + cm),
+        "fig10_calm_velocities.png": lambda: plots.velocities(both_c, title="Figure 10 analogue: velocities (calm)" + cm),
+        "fig11_calm_rc_inputs.png": lambda: plots.inputs(cr, "RC", "Figure 11 analogue: RC inputs (calm)", _input_note(calm["rc"])),
+        "fig12_calm_nttc_inputs.png": lambda: plots.inputs(cn, "NTTC", "Figure 12 analogue: NTTC inputs (calm)", _input_note(calm["nttc"])),
         "fig13_waves_rc_trajectory.png": lambda: plots.trajectory_snapshots(
-            wr, "RC", title=f"Figure 13 analogue: RC under waves, region circle and ship (triangle ×2) at {_SNAPSHOTS} s"),
-        "fig14_waves_rc_errors.png": lambda: plots.pose_errors(wr, "RC", "Figure 14 analogue: RC pose errors under waves"),
-        "fig15_waves_rc_inputs.png": lambda: plots.inputs(wr, "RC", "Figure 15 analogue: RC inputs under waves", _input_note(wr)),
+            wr, "RC", title=f"Figure 13 analogue: RC under waves, region circle and ship (triangle ×2) at {_SNAPSHOTS} s" + wm),
+        "fig14_waves_rc_errors.png": lambda: plots.pose_errors(wr, "RC", "Figure 14 analogue: RC pose errors under waves" + wm),
+        "fig15_waves_rc_inputs.png": lambda: plots.inputs(wr, "RC", "Figure 15 analogue: RC inputs under waves", _input_note(waves["rc"])),
         "fig16_waves_nttc_trajectory.png": lambda: plots.trajectory_snapshots(
-            wn, "NTTC", title=f"Figure 16 analogue: NTTC under waves, region circle and ship (triangle ×2) at {_SNAPSHOTS} s"),
-        "fig17_waves_nttc_errors.png": lambda: plots.pose_errors(wn, "NTTC", "Figure 17 analogue: NTTC pose errors under waves"),
-        "fig18_waves_nttc_inputs.png": lambda: plots.inputs(wn, "NTTC", "Figure 18 analogue: NTTC inputs under waves", _input_note(wn)),
+            wn, "NTTC", title=f"Figure 16 analogue: NTTC under waves, region circle and ship (triangle ×2) at {_SNAPSHOTS} s" + wm),
+        "fig17_waves_nttc_errors.png": lambda: plots.pose_errors(wn, "NTTC", "Figure 17 analogue: NTTC pose errors under waves" + wm),
+        "fig18_waves_nttc_inputs.png": lambda: plots.inputs(wn, "NTTC", "Figure 18 analogue: NTTC inputs under waves", _input_note(waves["nttc"])),
         "extra_waves_relative_position.png": lambda: _relative_figure(waves),
         "extra_waves_yaw_error.png": lambda: plots.error(
             {"RC": wr, "NTTC": wn}, 2, ylim=(-ryaw_deg - 0.25, -ryaw_deg + 0.75), xlim=(20.0, wr.config.simulation.t_final),
-            title="Yaw error under waves (seed 0), zoom on the lower bound −R_yaw"),
+            title="Yaw error under waves (seed 0), zoom on the lower bound −R_yaw" + wm),
         "extra_calm_distance.png": lambda: plots.pose_errors(both_c, rows=("dp", "dpsi"),
-                                                             title="Calm: distance from the centre and yaw error"),
+                                                             title="Calm: distance from the centre and yaw error" + cm),
         "extra_calm_estimates.png": lambda: plots.estimates(both_c, np.asarray(theta_true(cr.config.vessel.params())),
-                                                            "Adaptive estimates θ̂ (calm), true values dotted"),
+                                                            "Adaptive estimates θ̂ (calm), true values dotted" + cm),
     }
     written = []
     out.mkdir(parents=True, exist_ok=True)
@@ -111,4 +117,5 @@ def _relative_figure(waves: dict):
         b = switching_equilibrium(res.config)
         boxes[label] = (b[0], b[1])
     return plots.relative_position(runs, boxes, t_from=30.0,
-                                   title="Under waves, t ≥ 30 s: ship position relative to the region centre")
+                                   title="Under waves, t ≥ 30 s: ship position relative to the region centre"
+                                   + f" [{mode_note(waves['nttc'])}]")

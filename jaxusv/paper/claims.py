@@ -11,9 +11,10 @@ import numpy as np
 from ..config import Config
 from .fmt import num, pm, vec
 from .mechanisms import crest_times, switching_equilibrium, wave_force_std
-from .scenarios import LAWS, MODE_LABEL, MODES, PAPER_TABLE2, SEGMENTS, Size
+from .scenarios import CALM_MODE_WHY, FIGURE_MODES, LAWS, MODE_LABEL, MODES, PAPER_TABLE2, SEGMENTS, Size
 from .segments import BAND, segment_stats, segments
 from .series import series
+from .table2 import convergence_note
 
 #: The paper's instants of RC's velocity overshoots (Figure 10, s).
 PAPER_OVERSHOOTS = (200.0, 600.0, 1400.0)
@@ -21,6 +22,9 @@ PAPER_OVERSHOOTS = (200.0, 600.0, 1400.0)
 PAPER_RC_YAW_EXIT = (300.0, 400.0)
 #: A measured Table 2 value within this relative distance of the paper's matches it.
 MATCH_REL = 0.2
+#: A converged Table 2 mean within this relative distance of the paper's value reproduces it
+#: (the converged Monte Carlo's 95 % half-width is ~0.3 %).
+REPRODUCED_REL = 0.02
 
 
 def _seg_line(label: str, seg: dict) -> str:
@@ -54,12 +58,24 @@ class Evidence:
     mc: dict     # {mode: {law: table2 entry}}
     t2: dict
 
+    waves: dict  # {law: waves task output (result, status)}
+
     @property
     def ws0(self) -> str:
-        return f"waves seed {self.cfg_w.simulation.seed}"
+        """The waves figure runs: seed, integration mode and convergence status."""
+        st = self.waves["nttc"]["status"]["status"]
+        return f"waves seed {self.cfg_w.simulation.seed} ({MODE_LABEL[FIGURE_MODES['waves']]}, {st})"
+
+    @property
+    def c0(self) -> str:
+        """The calm runs' integration mode and convergence status."""
+        return f"{MODE_LABEL[FIGURE_MODES['calm']]}, {self.calm['nttc']['status']['status']}"
+
+    def mc_label(self, mode: str, law: str) -> str:
+        return f"waves MC n = {self.mc[mode][law]['n_seeds']}, {MODE_LABEL[mode]} ({convergence_note(self.t2, mode, law)})"
 
     def mc_region(self, law: str) -> list:
-        return [f"waves MC, {MODE_LABEL[m]}: in-region fraction {pm(self.mc[m][law]['mc_in_region_fraction'])}, "
+        return [f"{self.mc_label(m, law)}: in-region fraction {pm(self.mc[m][law]['mc_in_region_fraction'])}, "
                 f"boundary fraction {pm(self.mc[m][law]['mc_boundary_fraction'])}" for m in MODES]
 
 
@@ -70,7 +86,7 @@ def build_claims(calm: dict, waves: dict, t2: dict) -> list:
     e = Evidence(calm, calm["nttc"]["result"].config, waves["nttc"]["result"].config, cs, ws,
                  {law: segments(cs[law], "calm") for law in LAWS},
                  {law: segments(ws[law], "waves")["waves"] for law in LAWS},
-                 {mode: t2["modes"][mode]["laws"] for mode in MODES}, t2)
+                 {mode: t2["modes"][mode]["laws"] for mode in MODES}, t2, waves)
     return [_c1(e), _c2(e), _c3(e), _c4(e), _c5(e), _c6(e), _c7(e), *_c8_c9(e), _c10(e)]
 
 
@@ -81,11 +97,11 @@ def _claim(cid, claim, figs, evidence, verdict, note="") -> dict:
 def _c1(e: Evidence) -> dict:
     """RC converges onto the boundary."""
     cseg, wseg = e.cseg["rc"], e.wseg["rc"]
-    rc_b = [cseg["calm_line"].get("boundary"), wseg.get("boundary"), e.mc["continuous"]["rc"]["mc_boundary_fraction"]["mean"]]
+    rc_b = [cseg["calm_line"].get("boundary"), wseg.get("boundary"), e.mc["converged"]["rc"]["mc_boundary_fraction"]["mean"]]
     ok = None if any(v is None or not np.isfinite(v) for v in rc_b) else all(v > 0.5 for v in rc_b)
     return _claim("C1", "RC: the ship converges onto the boundary of the moving region (not into it).",
                   "4, 8, 9, 13, 14",
-                  [_seg_line("calm line, RC", cseg["calm_line"]), _seg_line("calm curve, RC", cseg["calm_curve"]),
+                  [_seg_line(f"calm line, RC ({e.c0})", cseg["calm_line"]), _seg_line("calm curve, RC", cseg["calm_curve"]),
                    _seg_line(f"{e.ws0}, RC", wseg)] + e.mc_region("rc"),
                   _verdict(ok),
                   "Inside the region RC has no position feedback (Ξ_e = 0): the ship keeps the offset with which it "
@@ -105,7 +121,7 @@ def _c2(e: Evidence) -> dict:
     ok = None if not measurable else all(i > 0.9 and (b is None or not np.isfinite(b) or b < 0.5) for i, b in vals)
     return _claim("C2", "NTTC: the ship's position and yaw converge *into* the region rather than onto its boundary.",
                   "5, 6, 8, 9, 16, 17",
-                  [_seg_line("calm line, NTTC", cseg["calm_line"]), _seg_line("calm curve, NTTC", cseg["calm_curve"]),
+                  [_seg_line(f"calm line, NTTC ({e.c0})", cseg["calm_line"]), _seg_line("calm curve, NTTC", cseg["calm_curve"]),
                    _seg_line(f"{e.ws0}, NTTC", wseg)] + e.mc_region("nttc"),
                   _verdict(ok),
                   "See M1: with K_s at its R7 lower bound the switching term pushes every component to "
@@ -180,8 +196,7 @@ def _c6(e: Evidence) -> dict:
     tv = {law: np.asarray(metrics[law]["tau_total_variation"][0]) for law in LAWS}
     lower = tv["nttc"] < tv["rc"]
     return _claim("C6", "Calm: NTTC's inputs chatter less (change less often) than RC's.", "11, 12",
-                  [f"total variation per second ({e.cfg_c.controller.sampling}, dt {e.cfg_c.simulation.dt * 1e3:g} ms, "
-                   f"whole run): RC {vec(tv['rc'], '{:.1f}')}, "
+                  [f"total variation per second ({e.c0}, whole run): RC {vec(tv['rc'], '{:.1f}')}, "
                    f"NTTC {vec(tv['nttc'], '{:.1f}')} (NTTC lower in {int(lower.sum())}/3)",
                    f"RMS: RC {vec(metrics['rc']['rms_tau'][0], '{:.2f}')}, "
                    f"NTTC {vec(metrics['nttc']['rms_tau'][0], '{:.2f}')}"],
@@ -220,7 +235,8 @@ def _c8_c9(e: Evidence) -> list:
             lower = [h < 0 for h in p[q]["high"]]
             higher = [lo > 0 for lo in p[q]["low"]]
             oks.append(all(lower))
-            ev.append(f"whole run, {MODE_LABEL[mode]}: NTTC − RC = " + ", ".join(pm(p[q], i) for i in range(3))
+            ev.append(f"whole run, {MODE_LABEL[mode]} ({convergence_note(e.t2, mode, 'nttc')}): NTTC − RC = "
+                      + ", ".join(pm(p[q], i) for i in range(3))
                       + f" (paired over {p['n']} seeds); significantly lower in {sum(lower)}/3, higher in {sum(higher)}/3")
         settled = [wseg[law].get(q) for law in LAWS]
         late_lower = None
@@ -228,7 +244,7 @@ def _c8_c9(e: Evidence) -> list:
             late_lower = [a < b for a, b in zip(settled[1], settled[0])]
             ev.append(f"after the approach (seed {e.cfg_w.simulation.seed}, t {wseg['rc']['t0']:g}-"
                       f"{wseg['rc']['t1']:g} s, recorded samples every {ws.t[1] - ws.t[0]:g} s, "
-                      f"{e.cfg_w.controller.sampling}): RC {vec(settled[0], '{:.3g}')}, "
+                      f"{MODE_LABEL[FIGURE_MODES['waves']]}): RC {vec(settled[0], '{:.3g}')}, "
                       f"NTTC {vec(settled[1], '{:.3g}')}; NTTC lower in {sum(late_lower)}/3")
         note = ("The whole-run values are dominated by the saturated, switching approach of the first ~20 s, which is "
                 "nearly the same for both laws; the settled window isolates the tracking phase.")
@@ -237,37 +253,68 @@ def _c8_c9(e: Evidence) -> list:
     return out
 
 
+def reading(t2: dict) -> dict:
+    """Which of the paper's Table 2 numbers the converged model reproduces (the converged
+    Monte Carlo mean within :data:`REPRODUCED_REL` of the paper's value) and which it does not:
+    {"reproduced": [...], "not_reproduced": [...]}, each entry (law, input, measured, paper, relative)."""
+    out = {"reproduced": [], "not_reproduced": []}
+    for law in LAWS:
+        m = t2["modes"]["converged"]["laws"][law]["mc_rms_tau"]["mean"]
+        for dof, a, b in zip(("τu", "τv", "τr"), m, PAPER_TABLE2[law]):
+            rel = a / b - 1
+            out["reproduced" if abs(rel) <= REPRODUCED_REL else "not_reproduced"].append((law, dof, a, b, rel))
+    return out
+
+
+def reading_lines(rd: dict, t2: dict) -> list:
+    """The reading of the paper in plain sentences."""
+    item = lambda r: f"{r[0].upper()} {r[1]} ({r[2]:.2f} vs {r[3]:.2f}, {100 * r[4]:+.1f} %)"
+    n = t2["modes"]["converged"]["laws"]["rc"]["n_seeds"]
+    return [f"Converged continuous-mode Monte Carlo ({n} seeds) against the paper's Table 2, within "
+            f"{100 * REPRODUCED_REL:g} %:",
+            "reproduced: " + (", ".join(item(r) for r in rd["reproduced"]) or "none"),
+            "not reproduced: " + (", ".join(item(r) for r in rd["not_reproduced"]) or "none")]
+
+
 def _c10(e: Evidence) -> dict:
-    """Table 2 magnitudes within MATCH_REL of the paper's."""
-    ev = []
+    """Table 2 magnitudes: the converged values against the paper's, the fixed-step ones beside."""
+    rd = reading(e.t2)
+    ev = reading_lines(rd, e.t2)
     for mode in MODES:
         for law in LAWS:
             m = e.mc[mode][law]["mc_rms_tau"]["mean"]
-            ev.append(f"{MODE_LABEL[mode]}, {law.upper()}: measured/paper = "
+            ev.append(f"{e.mc_label(mode, law)}, {law.upper()}: measured/paper = "
                       + ", ".join(f"{a / b:.2f}" for a, b in zip(m, PAPER_TABLE2[law])))
-    within = [abs(a / b - 1) <= MATCH_REL for mode in MODES for law in LAWS
-              for a, b in zip(e.mc[mode][law]["mc_rms_tau"]["mean"], PAPER_TABLE2[law])]
     paper = ", ".join(f"{law.upper()} " + " / ".join(f"{x:.2f}" for x in PAPER_TABLE2[law]) for law in LAWS)
-    return _claim("C10", f"Table 2 magnitudes: {paper} (N, N, N m).", "Table 2", ev,
-                  _verdict(all(within), partly=any(within)),
-                  f"Within {100 * MATCH_REL:g} % counts as matching. The RMS is dominated by the saturated approach "
-                  f"from {e.ws['rc'].distance[0]:.0f} m away in the first ~20 s, so it depends on dt in continuous mode "
-                  "(R13) and on anything that shapes the transient.")
+    c = _claim("C10", f"Table 2 magnitudes: {paper} (N, N, N m).", "Table 2", ev,
+               _verdict(not rd["not_reproduced"], partly=bool(rd["reproduced"])),
+               f"Judged on the converged mode (the model's numbers, not the step size's): within "
+               f"{100 * REPRODUCED_REL:g} % counts as reproduced. The fixed-step continuous values are dominated by "
+               "integration error during the saturated approach from "
+               f"{e.ws['rc'].distance[0]:.0f} m away (R15); the sampled law is another controller (R13). The RMS is "
+               "dominated by that approach, so it also depends on anything that shapes the transient.")
+    c["reading"] = rd
+    return c
 
 
-def claims_md(claims: list, mech: list, size: Size, cfg_c: Config) -> str:
+def claims_md(claims: list, mech: list, size: Size, cfg_c: Config, t2: dict) -> str:
     """claims.md from :func:`build_claims` and :func:`jaxusv.paper.mechanisms.mechanisms`;
-    ``cfg_c`` is the calm scenario."""
+    ``cfg_c`` is the calm scenario, ``t2`` Table 2 (:func:`jaxusv.paper.table2.table2`)."""
     sim = cfg_c.simulation
+    c10 = next(c for c in claims if c["id"] == "C10")
     L = ["# The paper's claims, measured", "",
          "Each claim of Section 4 (docs/MODEL.md §8) with the evidence this reproduction measures and a verdict. "
          f"Calm = docs/MODEL.md §3 ({size.calm_t_final:g} s, line then sinusoid, no waves), single run, "
-         f"{cfg_c.controller.sampling} law, dt = {sim.dt * 1e3:g} ms; waves = docs/MODEL.md §6 "
-         f"({size.waves_t_final:g} s line), seed {sim.seed} and the Monte Carlo of table2.md. Boundary band: "
+         f"{MODE_LABEL[FIGURE_MODES['calm']]} ({CALM_MODE_WHY}); waves = docs/MODEL.md §6 "
+         f"({size.waves_t_final:g} s line), seed {sim.seed} ({MODE_LABEL[FIGURE_MODES['waves']]}) and the Monte "
+         "Carlo of table2.md in every integration mode, each line naming its mode and convergence. Boundary band: "
          f"|δp| ∈ [{BAND:g}, 1] R_p or |δψ| ∈ [{BAND:g}, 1] R_yaw among in-region samples; segment statistics use the "
          "recorded samples.", ""]
     if size.name != "full":
         L += ["**Quick run: short horizons and few seeds; verdicts may differ from the full run.**", ""]
+    L += ["## Reading of the paper's Table 2", ""] + [f"- {x}" for x in reading_lines(c10["reading"], t2)] + [
+        "- The fixed-step continuous values (RK4 5 ms) are not converged (R15) and are kept in table2.md only "
+        "beside the converged ones.", ""]
     L += ["| claim | paper figures | verdict |", "|---|---|---|"]
     L += [f"| {c['id']}: {c['claim']} | {c['figures']} | **{c['verdict']}** |" for c in claims]
     L.append("")

@@ -16,8 +16,11 @@ def _arguments(p, common) -> None:
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
     p.add_argument("--quick", action="store_true",
                    help=f"fast version for CI: calm {QUICK.calm_t_final:g} s, waves {QUICK.waves_t_final:g} s, "
-                        f"{QUICK.mc_seeds} seeds, {QUICK.levels} step sizes")
+                        f"{QUICK.mc_seeds} seeds ({QUICK.converged_seeds} converged), {QUICK.levels} step sizes")
     p.add_argument("--seeds", type=int, help=f"Monte Carlo wave seeds (default {FULL.mc_seeds}; quick {QUICK.mc_seeds})")
+    p.add_argument("--converged-seeds", type=int,
+                   help=f"Monte Carlo wave seeds of the converged continuous mode (adaptive, ~100x the cost of a 5 ms "
+                        f"run; default {FULL.converged_seeds}; quick {QUICK.converged_seeds})")
     p.add_argument("--sensitivity-seeds", type=int,
                    help=f"wave seeds per sensitivity row (default {FULL.sensitivity_seeds}; quick {QUICK.sensitivity_seeds})")
     p.add_argument("--levels", type=int, help=f"step sizes of the study, dt/2^j (default {FULL.levels}; quick {QUICK.levels})")
@@ -34,7 +37,8 @@ def _arguments(p, common) -> None:
 def cmd_reproduce(args) -> int:
     size = QUICK if args.quick else FULL
     changes = {}
-    for name, attr, low in (("--seeds", "seeds", 2), ("--sensitivity-seeds", "sensitivity_seeds", 2),
+    for name, attr, low in (("--seeds", "seeds", 2), ("--converged-seeds", "converged_seeds", 2),
+                            ("--sensitivity-seeds", "sensitivity_seeds", 2),
                             ("--levels", "levels", 1), ("--jobs", "jobs", 1)):
         v = getattr(args, attr)
         if v is not None and v < low:
@@ -43,15 +47,17 @@ def cmd_reproduce(args) -> int:
         raise ConfigError(f"--seed: must be >= 0, got {args.seed}", key="--seed")
     if args.seeds is not None:
         changes["mc_seeds"] = args.seeds
+    if args.converged_seeds is not None:
+        changes["converged_seeds"] = args.converged_seeds
+        changes["converged_lane"] = min(size.converged_lane, args.converged_seeds)
     if args.sensitivity_seeds is not None:
         changes["sensitivity_seeds"] = args.sensitivity_seeds
     if args.levels is not None:
         changes["levels"] = args.levels
     if changes:
         size = dataclasses.replace(size, name=size.name + "+custom" if size is QUICK else "custom", **changes)
-        if size.name == "custom" and size.mc_seeds == FULL.mc_seeds and size.levels == FULL.levels \
-                and size.sensitivity_seeds == FULL.sensitivity_seeds:
-            size = dataclasses.replace(size, name="full")
+        if size.name == "custom" and dataclasses.replace(size, name=FULL.name) == FULL:
+            size = FULL
     log = (lambda *a, **k: None) if args.quiet else (lambda msg: print(msg, flush=True))
     if args.rewrite:
         rewrite(args.out, log=log, gallery=Path(args.gallery) if args.gallery else None)

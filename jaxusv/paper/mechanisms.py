@@ -54,7 +54,7 @@ def mechanisms(calm: dict, waves: dict, sj: dict, cfg_w: Config) -> list:
 
 def _m1(sj: dict, cfg_w: Config) -> dict:
     reg = cfg_w.region
-    nt = sj["waves"]["continuous"]["nttc"]
+    nt = sj["waves"]["continuous_rk4"]["nttc"]  # the final position converges at 5 ms (table2.md)
     rows = []
     for key in ("baseline", "R7_ks2x", "R7_ks_spec", "R8_sigma3_005R", "R8_sigma3_05R"):
         if key not in nt:
@@ -82,7 +82,9 @@ def _m1(sj: dict, cfg_w: Config) -> dict:
                      f"circle (in-region fraction ≈ 0). The yaw equilibrium, {eq[2] / reg.yaw_bound:.2f} R_yaw, is "
                      f"itself inside the {BAND:g} boundary band. A K_s large enough that sqrt(2)·ln(1+ω)/K_s < "
                      f"{BAND:g} R_p (e.g. 2 × bound) puts the ship inside, at the predicted box corner."),
-            "evidence": rows}
+            "evidence": ["measured: the fixed-step (RK4 5 ms) Monte Carlo of sensitivity.md; its RMS inputs are not "
+                         "converged (R15), but the final position moves by under 1 mm per halving of dt (table2.md)"]
+            + rows}
 
 
 def _m2(calm: dict, cfg_c: Config) -> dict:

@@ -16,7 +16,7 @@ from ..montecarlo import plots as mc_plots
 from .catalogue import FIGURES, GALLERY, make_figures
 from .claims import build_claims, claims_md
 from .mechanisms import mechanisms
-from .scenarios import CACHE, FULL, LAWS, MODES, Size, alternatives, scenario
+from .scenarios import CACHE, FULL, LAWS, MODES, SENSITIVITY_MODES, STUDY_MODES, Size, alternatives, scenario
 from .sensitivity import sensitivity, sensitivity_md
 from .table2 import table2, table2_md
 from .tasks import calm_task, mc_task, run_tasks, study_task, waves_task
@@ -31,7 +31,8 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
     runs.mkdir(exist_ok=True)
     jobs = jobs or min(2, os.cpu_count() or 1)
     log(f"jaxusv reproduce ({size.name}): calm {size.calm_t_final:g} s, waves {size.waves_t_final:g} s, "
-        f"{size.mc_seeds} Monte Carlo seeds, {size.sensitivity_seeds} sensitivity seeds, {size.levels} step sizes, "
+        f"{size.mc_seeds} Monte Carlo seeds ({size.converged_seeds} converged), {size.sensitivity_seeds} sensitivity "
+        f"seeds, {size.levels} step sizes, "
         f"{jobs} worker thread(s) -> {out}")
     tasks = {}
     for mode in MODES:  # longest first
@@ -39,7 +40,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
     for law in LAWS:
         tasks[f"calm {law}"] = (lambda l=law: calm_task(l, size, seed))
         tasks[f"waves {law}"] = (lambda l=law: waves_task(l, size, seed))
-    for mode in MODES:
+    for mode in STUDY_MODES:
         for law in LAWS:
             tasks[f"study {law} {mode}"] = (lambda l=law, m=mode: study_task(l, m, size, seed))
     r = run_tasks(tasks, jobs, log)
@@ -58,6 +59,9 @@ def rewrite(out, log: Callable = print, gallery: Optional[Path] = None) -> dict:
             cache = pickle.load(f)
     except FileNotFoundError:
         raise io.OutputError(f"{out}: no runs/{CACHE}; run `jaxusv reproduce --out {out}` first") from None
+    if not all(f"montecarlo {mode}" in cache["results"] for mode in MODES):
+        raise io.OutputError(f"{out}: runs/{CACHE} predates the integration modes {', '.join(MODES)}; "
+                             f"run `jaxusv reproduce --out {out} --force` again")
     timing = {"t_start": time.perf_counter(), "rewritten": True}
     try:
         old = json.loads((out / "reproduce.json").read_text())
@@ -77,15 +81,15 @@ def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[i
     figdir, runs = out / "figures", out / "runs"
     calm = {law: r[f"calm {law}"] for law in LAWS}
     waves = {law: r[f"waves {law}"] for law in LAWS}
-    studies = {(law, mode): r[f"study {law} {mode}"] for law in LAWS for mode in MODES}
+    studies = {(law, mode): r[f"study {law} {mode}"] for law in LAWS for mode in STUDY_MODES}
     mcs = {mode: r[f"montecarlo {mode}"] for mode in MODES}
-    sens = {(law, mode): mcs[mode]["sensitivity"][law] for law in LAWS for mode in MODES}
+    sens = {(law, mode): mcs[mode]["sensitivity"][law] for law in LAWS for mode in SENSITIVITY_MODES}
 
     for name, group in (("calm", calm), ("waves", waves)):
         for law in LAWS:
             d = runs / f"{name}_{law}"
             d.mkdir(exist_ok=True)
-            io.write_run(d, group[law]["result"])
+            io.write_run(d, group[law]["result"], {"convergence": group[law]["status"]})
     log("writing figures")
     figures = make_figures(calm, waves, figdir)
     for mode, mc in mcs.items():
@@ -96,7 +100,7 @@ def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[i
         make_figures(calm, waves, Path(gallery), dpi=70, only=GALLERY)
 
     cfg_w, cfg_c = scenario("waves", size=size, seed=seed), scenario("calm", size=size, seed=seed)
-    t2 = table2(studies, mcs, size)
+    t2 = table2(studies, mcs, waves, size)
     io.write_json(out / "table2.json", t2)
     (out / "table2.md").write_text(table2_md(t2, cfg_w))
     sj = sensitivity(calm, sens)
@@ -105,7 +109,7 @@ def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[i
     cl = build_claims(calm, waves, t2)
     mech = mechanisms(calm, waves, sj, cfg_w)
     io.write_json(out / "claims.json", {"claims": cl, "mechanisms": mech})
-    (out / "claims.md").write_text(claims_md(cl, mech, size, cfg_c))
+    (out / "claims.md").write_text(claims_md(cl, mech, size, cfg_c, t2))
 
     summary = {"kind": "reproduce", "size": dataclasses.asdict(size), "seed": seed, "jobs": jobs,
                "wall_time_s": time.perf_counter() - t_start, **timing,

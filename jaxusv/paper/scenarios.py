@@ -13,11 +13,29 @@ from .fmt import vec
 LAWS = ("rc", "nttc")
 #: Table 2 of the paper: RMS of [tau_u N, tau_v N, tau_r N m] (waves, 200 s, straight line).
 PAPER_TABLE2 = {"rc": (6.41, 3.71, 1.26), "nttc": (4.65, 3.45, 1.14)}
-#: Controller modes of Table 2 (R13): the paper's continuous law and a 200 Hz sampled one.
-MODES = {"continuous": {"controller.sampling": "continuous"},
-         "sampled": {"controller.sampling": "sampled", "controller.period": 0.005}}
-MODE_LABEL = {"continuous": "continuous (law at every RK4 stage)",
-              "sampled": f"sampled {1 / MODES['sampled']['controller.period']:g} Hz (ZOH)"}
+#: Integration modes of Table 2 (R13, R15), each named explicitly (never the config's default):
+#: the paper's continuous law integrated to convergence by the error-controlled pair, the same
+#: law with fixed 5 ms RK4 steps (which do not resolve R15's fast mode), and the law sampled at
+#: 200 Hz (R13, RK4 of the held law at 5 ms).
+MODES = {"converged": {"controller.sampling": "continuous", "simulation.integrator": "adaptive"},
+         "continuous_rk4": {"controller.sampling": "continuous", "simulation.integrator": "rk4"},
+         "sampled": {"controller.sampling": "sampled", "controller.period": 0.005, "simulation.integrator": "rk4"}}
+MODE_LABEL = {"converged": "continuous, adaptive Dormand–Prince 5(4)",
+              "continuous_rk4": "continuous, fixed step RK4 5 ms",
+              "sampled": f"sampled {1 / MODES['sampled']['controller.period']:g} Hz (ZOH), RK4 5 ms"}
+#: The modes with a step-size study (the continuous one with the adaptive run as its
+#: reference where ``Size.study_adaptive``); the converged mode's single seed is its waves
+#: figure run.
+STUDY_MODES = ("continuous_rk4", "sampled")
+#: The modes whose Monte Carlo also runs the waves alternatives of sensitivity.md (the
+#: converged mode costs ~100x a 5 ms run: its Table 2 columns only).
+SENSITIVITY_MODES = ("continuous_rk4", "sampled")
+#: The integration mode of the figure runs: converged under waves (200 s, ~30 s a run); the
+#: calm runs (2000 s) stay on fixed 5 ms steps, for the reason in CALM_MODE_WHY.
+FIGURE_MODES = {"calm": "continuous_rk4", "waves": "converged"}
+CALM_MODE_WHY = ("converged, the calm run is not affordable: its first 20 s alone took 1.6 M adaptive steps "
+                 "(5 min on a shared 2-core CPU), and the jump of R3 at t_switch restarts the approach with "
+                 "|ν_re| ~ 1e7 m/s")
 DOF = ("τu [N]", "τv [N]", "τr [N m]")
 
 #: docs/MODEL.md §3 / §6 scenarios: the shipped sweep file (:mod:`jaxusv.examples`) of each,
@@ -31,7 +49,8 @@ SEGMENTS = {"calm_line": (50.0, 200.0), "calm_curve": (300.0, math.inf), "waves"
 
 @dataclass(frozen=True)
 class Size:
-    """How much to compute: horizons (s), seeds, step-size levels, Monte Carlo lane width."""
+    """How much to compute: horizons (s), seeds, step-size levels, Monte Carlo lane width;
+    the converged mode's seeds and lane width (R15: ~100x the cost of a 5 ms run)."""
 
     name: str
     calm_t_final: float
@@ -40,21 +59,31 @@ class Size:
     sensitivity_seeds: int
     levels: int
     lane: int
+    converged_seeds: int = 2
+    converged_lane: int = 1
+    study_adaptive: bool = False  # the continuous study's adaptive reference run (two more compilations)
+    converged_tol: Optional[float] = None  # rtol = atol of the converged mode; None: the config's (1e-10)
 
 
-FULL = Size("full", 2000.0, 200.0, 1024, 64, 4, 64)
-QUICK = Size("quick", 400.0, 100.0, 8, 8, 2, 8)
+#: 32 converged seeds: 64 of one law did not finish in 12 min on the shared 2-core CPU (load ~9).
+FULL = Size("full", 2000.0, 200.0, 1024, 64, 4, 64, 32, 16, True)
+#: --quick: the converged mode at rtol = atol = 1e-8 (RMS tau within 0.4 % of 1e-10's, 2.4x fewer steps).
+QUICK = Size("quick", 400.0, 100.0, 8, 8, 2, 8, 2, 1, False, 1e-8)
 
 
-def scenario(name: str, law: str = "nttc", mode: str = "continuous", size: Size = FULL, seed: int = 0,
+def scenario(name: str, law: str = "nttc", mode: Optional[str] = None, size: Size = FULL, seed: int = 0,
              changes: Optional[dict] = None) -> Config:
     """The validated config of scenario ``name`` ("calm" or "waves") for one law and mode: its
-    sweep file with the horizon of ``size``, wave seed ``seed`` and the finer recording interval."""
+    sweep file with the horizon of ``size``, wave seed ``seed`` and the finer recording interval;
+    ``mode`` (a key of :data:`MODES`) defaults to the scenario's figure mode (:data:`FIGURE_MODES`)."""
     sweep, record_every = SCENARIOS[name]
+    mode = mode or FIGURE_MODES[name]
     t_final = size.calm_t_final if name == "calm" else size.waves_t_final
+    tol = {"simulation.rtol": size.converged_tol, "simulation.atol": size.converged_tol} \
+        if mode == "converged" and size.converged_tol is not None else {}
     cfg = load_config(examples.path(sweep), {"simulation.t_final": t_final, "simulation.seed": seed,
                                              "simulation.record_every": record_every,
-                                             "controller.law": law, **MODES[mode]})
+                                             "controller.law": law, **MODES[mode], **tol})
     return cfg.updated(changes) if changes else cfg
 
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..config import Config
 from .fmt import delta, mean_ci, num, valid
-from .scenarios import LAWS, MODE_LABEL, SEGMENTS, Size, alternatives
+from .scenarios import FIGURE_MODES, LAWS, MODE_LABEL, SEGMENTS, Size, alternatives
 from .segments import first_metrics, segments
 from .series import series
 
@@ -41,12 +41,17 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config, cfg_c: Config) -> str:
     L = ["# Sensitivity to the paper's gaps", "",
          "Each row changes one unstated or inconsistent choice of the paper (the R-choices of docs/MODEL.md) and reruns the "
          "scenario; (±x) is the change from the baseline row. A blank law column means the change cannot act on "
-         "that law (K_s and σ enter only NTTC's switching term; RC rows would equal the baseline).", ""]
+         "that law (K_s and σ enter only NTTC's switching term; RC rows would equal the baseline).",
+         "The alternatives run with fixed 5 ms RK4 steps (continuous law: **not converged**, R15; the sampled law's "
+         "values converge within ~2 %): each row is a fixed-step Monte Carlo, cheap enough for every alternative. "
+         "They say how far each choice moves the results at fixed dt; the converged values of the baseline are in "
+         "table2.md.", ""]
     if size.name != "full":
         L += ["**Quick run: short horizons, few seeds.**", ""]
     for mode, laws in sj["waves"].items():
         n = next(iter(laws["rc"].values()))["n"]
-        L += [f"## Table 2 values under waves: {MODE_LABEL[mode]} (mean over {n} wave seeds)", "",
+        conv = ", not converged" if mode == "continuous_rk4" else ""
+        L += [f"## Table 2 values under waves: {MODE_LABEL[mode]}{conv} (mean over {n} wave seeds)", "",
               "| R | alternative | RC RMS τu | RC RMS τv | RC RMS τr | NTTC RMS τu | NTTC RMS τv | NTTC RMS τr "
               "| RC in-region | NTTC in-region | NTTC boundary | NTTC final \\|δx\\|, \\|δy\\| [m], \\|δψ\\| [deg] |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -67,7 +72,8 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config, cfg_c: Config) -> str:
             cells.append(f"{fd[0]:.2f}, {fd[1]:.2f}, {math.degrees(fd[2]):.2f}")
             L.append(f"| {alt.rchoice} | {alt.label} | " + " | ".join(cells) + " |")
         L.append("")
-    L += ["## Calm scenario (docs/MODEL.md §3, single run, no waves): where R3 and R4 act", "",
+    L += [f"## Calm scenario (docs/MODEL.md §3, single run, no waves, {MODE_LABEL[FIGURE_MODES['calm']]}): "
+          "where R3 and R4 act", "",
           f"R3 and R4 only change the curved part (t > {t_switch:g} s). Segment columns use the recorded samples: "
           f"line = t in {list(SEGMENTS['calm_line'])} s, curve = t ≥ {SEGMENTS['calm_curve'][0]:g} s; "
           "'in' = fraction inside the region, 'bnd' = fraction of inside samples in the boundary band "
@@ -110,7 +116,8 @@ def _which_matters(sj: dict, alts: dict) -> list:
                     din.append(r["in_region_fraction"]["mean"] - b["in_region_fraction"]["mean"])
                 parts.append(f"waves {law.upper()}: Table 2 RMS moves by up to "
                              + " / ".join(f"{100 * x:.1f} %" for x in rel)
-                             + " (continuous / sampled), in-region fraction " + " / ".join(f"{x:+.2f}" for x in din))
+                             + f" ({' / '.join(MODE_LABEL[m] for m in sj['waves'])}), in-region fraction "
+                             + " / ".join(f"{x:+.2f}" for x in din))
         if "calm" in alt.scenarios:
             for law in alt.laws:
                 r, b = sj["calm"][law].get(key), sj["calm"][law]["baseline"]
