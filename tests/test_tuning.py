@@ -321,8 +321,8 @@ def test_cost_and_gradient_converge_when_dt_halves():
 
 #: The Table 2 scenario as tuned (sweeps/tune_nttc_waves.toml: waves, sampled at 200 Hz, the paper's initial
 #: state, eps started on the barrier) over the sweep's 60 s training horizon, one trajectory; K_s above its
-#: bound so that every difference is central.  The cost is compilation (reverse, forward, fd: ~150 s on the
-#: loaded 2-core machine, of which the 60 s rollouts are a few seconds), so a shorter horizon would not help.
+#: bound so that every difference is central.  The cost is compilation (reverse, forward, fd: 49 s of CPU time,
+#: 47 s wall on the shared 2-core machine; over 4 s instead of 60 s, 7 s less), so a shorter horizon would not help.
 BARRIER_60S = {"tuning.seeds_per_iteration": 1, "tuning.ks": [0.3, 0.3, 6.0]}
 
 
