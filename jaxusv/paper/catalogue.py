@@ -64,7 +64,7 @@ def make_figures(calm: dict, waves: dict, out: Path, dpi: int = 110, only=None) 
     """Write every figure of :data:`FIGURES` (or those in ``only``) as PNG into ``out``; the paths."""
     cr, cn = calm["rc"]["result"], calm["nttc"]["result"]
     wr, wn = waves["rc"]["result"], waves["nttc"]["result"]
-    cm, wm = f" [{mode_note(calm['nttc'])}]", f" [{mode_note(waves['nttc'])}]"
+    cm, wm = f"\n[{mode_note(calm['nttc'])}]", f"\n[{mode_note(waves['nttc'])}]"  # on a line of its own
     both_c = {"RC": cr, "NTTC": cn}
     ryaw_deg = math.degrees(wr.config.region.yaw_bound)
     figs = {
@@ -118,4 +118,4 @@ def _relative_figure(waves: dict):
         boxes[label] = (b[0], b[1])
     return plots.relative_position(runs, boxes, t_from=30.0,
                                    title="Under waves, t ≥ 30 s: ship position relative to the region centre"
-                                   + f" [{mode_note(waves['nttc'])}]")
+                                   + f"\n[{mode_note(waves['nttc'])}]")
