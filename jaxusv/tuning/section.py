@@ -120,11 +120,10 @@ class Tuning(_Keys):
                     and min(stability.inertias(cfg.vessel.params())) > 0)
         if feasible:  # otherwise Config.check names the culprit
             from .space import space
+            from .work import check_work
 
             space(cfg, self)  # initial values inside the feasible box
-        from .work import check_work
-
-        check_work(cfg, self)  # what cannot finish or fit is refused before anything compiles
+            check_work(cfg, self)  # what cannot finish or fit is refused before anything compiles
 
     def to_dict(self) -> dict:
         out = {"free": list(self.free)}

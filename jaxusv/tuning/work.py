@@ -21,16 +21,15 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
+import numpy as np
+
 from ..config import Config, ConfigError, Simulation
 from ..sim.rollout import carry_bytes, checkpoint_for
 from ..sim.scenario import MEMORY_FRACTION, physical_memory
 from .estimators import pathwise_mode
 from .objective import tuning_settings
 from .section import Tuning
-
-#: Coordinates per free gain (``Space.labels``).
-_SIZE = {"eps": 1, "beta": 3, "ks": 3}
-
+from .space import initial_gains
 
 class Work(NamedTuple):
     per_iteration: int     # rollouts per training iteration, at most
@@ -58,7 +57,7 @@ def _steps(T: float, dt: float) -> int:
 def estimate(cfg: Config, tc: Tuning) -> Work:
     """The :class:`Work` of ``jaxusv tune`` on ``cfg`` with [tuning] ``tc`` (no tracing of the rollout)."""
     sim = cfg.simulation
-    n = sum(_SIZE[g] for g in tc.free)
+    n = sum(np.size(v) for g, v in initial_gains(cfg, tc).items() if g in tc.free)  # coordinates (Space.n)
     B = tc.seeds_per_iteration
     zeroth = {"fd": 2 * n + 1, "es": 2 * (tc.es_directions or n) + 1}
     rollouts = {"reverse": 1, "forward": 1, **zeroth, "auto": 1 + zeroth[tc.fallback]}[tc.mode]
