@@ -17,6 +17,11 @@ start of each step (a controller sampled every ``dt``).  Everything is pure: ``j
 
     s0 = plant.PlantState(eta=jnp.array([0.0, 0.0, 0.3]), nu=jnp.zeros(3))
     final, (states, taus) = plant.run(preset("paper"), s0, hold_heading, None, 0.01, 1000)
+
+To run your law inside the full closed loop instead -- region metrics, waves, actuator lag,
+sampled or adaptive integration, batches, Monte Carlo, gradients -- pass it as ``law_fn``
+(:func:`jaxusv.model.control.user_law`) to ``jaxusv.simulate``, ``scenario.build`` or
+``jaxusv.montecarlo.run``.
 """
 from __future__ import annotations
 
