@@ -1,4 +1,11 @@
-"""The RC and NTTC control laws and the adaptation law (Eqs. 12-18, docs/MODEL.md §4-§5)."""
+"""The RC and NTTC control laws and the adaptation law (Eqs. 12-18, docs/MODEL.md §4-§5),
+and the boundary for a user's own law: :class:`LawContext`, :func:`user_law`, :func:`check_user`.
+
+A user law is ``law_fn(ctx, t, eta, nu, theta_hat) -> (tau, theta_hat_dot)``, (3,) / (8,)
+arrays in and out, run wherever the built-in laws run (``Settings.law_fn``,
+``jaxusv.simulate(..., law_fn=...)``, ``jaxusv.montecarlo.run(..., law_fn=...)``).  Compiled
+programs are cached per function object: pass the same function to reuse them.
+"""
 from __future__ import annotations
 
 from typing import Callable, NamedTuple
