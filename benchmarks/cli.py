@@ -10,7 +10,7 @@ from jaxusv.config import ConfigError, load_config, parse_assignments
 from jaxusv.io import write_json
 
 from .report import format_table, write_plots
-from .run import run_bench, table2_config
+from .run import FIXED_STEP, run_bench, table2_config
 
 
 def check(args) -> None:
@@ -38,7 +38,10 @@ def run(args) -> int:
     """Run the benchmark for the parsed ``jaxusv bench`` arguments; print the table."""
     check(args)
     changes = parse_assignments(args.changes)
-    cfg = load_config(args.config, changes) if args.config else table2_config(changes)
+    cfg = load_config(args.config, {**FIXED_STEP, **changes}) if args.config else table2_config(changes)
+    if cfg.integrator() != "rk4":
+        raise ConfigError("simulation.integrator: jaxusv bench times the fixed-step RK4 kernel the peers share; "
+                          "time the adaptive integrator with python -m benchmarks.converged", key="simulation.integrator")
     horizons = args.horizons
     t_final = args.t_final
     if args.plots and horizons is None and not args.quick:

@@ -31,9 +31,15 @@ TARGETS = {
 }
 
 
+#: The benchmark times the fixed-step kernel, the peers' integrator; the converged (adaptive)
+#: mode has its own benchmark, ``python -m benchmarks.converged``.
+FIXED_STEP = {"simulation.integrator": "rk4"}
+
+
 def table2_config(changes=None) -> Config:
-    """The workload: the Table 2 scenario of the paper, ``sweeps/paper_waves.toml`` (+ ``changes``)."""
-    return load_config(examples.path(TABLE2), changes)
+    """The workload: the Table 2 scenario of the paper, ``sweeps/paper_waves.toml``, with
+    fixed 5 ms RK4 steps (+ ``changes``)."""
+    return load_config(examples.path(TABLE2), {**FIXED_STEP, **(changes or {})})
 
 
 def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float | None = None,

@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--r15", action="store_true",
                    help="the R15 study: fixed steps 5e-3 ... 2.5e-6 s against the adaptive integrator (slow: minutes)")
     p.add_argument("--adaptive", action="store_true", help="add the adaptive (error-controlled) run as the reference")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="Monte Carlo over wave seeds 0..N-1 at every level: means with 95 %% CIs and paired changes")
     p.add_argument("--json", metavar="FILE", help="also write the study as JSON")
 
     from . import commands
@@ -104,7 +106,7 @@ def cmd_convergence(args) -> int:
     cfg = _load(args)
     dts = R15_DTS if args.r15 else args.dt
     result = study(cfg, levels=args.levels, progress=not args.quiet, dts=dts,
-                   adaptive=True if (args.r15 or args.adaptive) else None)
+                   adaptive=True if (args.r15 or args.adaptive) else None, seeds=args.seeds)
     print(format_study(result))
     if args.json:
         write_json(args.json, result)

@@ -41,7 +41,7 @@ class Simulation:
     # wave-hold breakpoints; "rk4" = fixed steps of dt; "auto" = adaptive in continuous mode
     # without an actuator lag (the fast mode of R15), RK4 in sampled and lag modes
     # (physical modes that fixed steps resolve).  Sampled mode always steps RK4 at dt.
-    integrator: str = _opt("rk4", choices=("auto", "adaptive", "rk4"))
+    integrator: str = _opt("auto", choices=("auto", "adaptive", "rk4"))
     pair: str = _opt("dopri5", choices=("dopri5", "bosh3"))
     rtol: float = _opt(1e-10, positive=True)  # 1e-10: RMS tau within 0.04 % of the limits (Table 2, seed 0)
     atol: float = _opt(1e-10, positive=True)
@@ -261,8 +261,11 @@ class Config:
             floor = 1e-6 if sim.precision == "float32" else 1e-14
             for name in ("rtol", "atol"):
                 if getattr(sim, name) < floor:
+                    chosen = ' (the choice of simulation.integrator = "auto" in continuous mode)' \
+                        if sim.integrator == "auto" else ""
                     raise ConfigError(f"simulation.{name}: {getattr(sim, name):g} is below what {sim.precision} "
-                                      f"can resolve; use >= {floor:g}", key=f"simulation.{name}")
+                                      f"can resolve for the adaptive integrator{chosen}; use >= {floor:g}, "
+                                      f'or simulation.integrator = "rk4"', key=f"simulation.{name}")
 
     # -- views ------------------------------------------------------------------
     def integrator(self) -> str:

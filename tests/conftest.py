@@ -22,8 +22,9 @@ import jaxusv  # noqa: E402
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SWEEPS = os.path.join(ROOT, "sweeps")
 
-#: A short horizon most physics tests share (one compilation per law/mode).
-SHORT = {"simulation.t_final": 2.0, "simulation.record_every": 10}
+#: A short horizon most physics tests share (one compilation per law/mode), with fixed-step
+#: RK4: the default integrator "auto" is adaptive in continuous mode (tests/test_adaptive.py).
+SHORT = {"simulation.t_final": 2.0, "simulation.record_every": 10, "simulation.integrator": "rk4"}
 
 
 @pytest.fixture(scope="session")

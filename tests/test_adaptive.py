@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxusv.config import load_config
+from jaxusv.config import ConfigError, load_config
 from jaxusv.sim import adaptive
 from jaxusv.sim.batch import keys_for, run_batch, shared_axes
 from jaxusv.sim.scenario import build
@@ -26,7 +26,8 @@ DT = 0.05
 
 
 def case(changes=None, dt=DT, record=False, **settings):
-    cfg = load_config(None, {**SMOOTH, "simulation.dt": dt, **(changes or {})})
+    """Fixed-step RK4 unless ``settings`` (Settings fields) say otherwise."""
+    cfg = load_config(None, {**SMOOTH, "simulation.dt": dt, "simulation.integrator": "rk4", **(changes or {})})
     s, p = build(cfg, record=record)
     return dataclasses.replace(s, **settings), p
 
@@ -159,3 +160,22 @@ def test_config_keys_and_refusals():
 
     assert Settings(integrator="adaptive").adaptive
     assert not Settings(integrator="adaptive", sampling="sampled").adaptive
+
+
+def test_auto_is_the_default_and_picks_the_integrator_by_mode():
+    """R15: the default "auto" integrates the continuous law adaptively (the fast mode) and
+    steps fixed RK4 where the held law (sampled) or a lag filters it; explicit choices win."""
+    assert load_config(None).simulation.integrator == "auto"
+    cases = [({}, "adaptive"),
+             ({"controller.sampling": "sampled"}, "rk4"),
+             ({"actuator.time_constant": [0.1, 0.0, 0.0]}, "rk4"),
+             ({"simulation.integrator": "rk4"}, "rk4"),
+             ({"simulation.integrator": "adaptive", "actuator.time_constant": [0.1, 0.1, 0.1]}, "adaptive")]
+    for changes, want in cases:
+        cfg = load_config(None, changes)
+        assert cfg.integrator() == want, changes
+        s, _ = build(cfg, record=False)
+        assert s.integrator == want and s.adaptive == (want == "adaptive"), changes
+    with pytest.raises(ConfigError, match=r'simulation.rtol: .*"auto".*simulation.integrator = "rk4"'):
+        load_config(None, {"simulation.precision": "float32"})  # auto -> adaptive, whose 1e-10 float32 cannot meet
+    load_config(None, {"simulation.precision": "float32", "controller.sampling": "sampled"})  # RK4: fine

@@ -46,7 +46,7 @@ CASES = [  # (law, initial eta): inside the region or close, no chaotic bang-ban
 
 
 def _cfg(law, eta, waves=False, t_final=2.0):
-    return jaxusv.load_config(None, {"simulation.t_final": t_final, "trajectory.kind": "line",
+    return jaxusv.load_config(None, {"simulation.t_final": t_final, "trajectory.kind": "line", "simulation.integrator": "rk4",
                                      "controller.law": law, "initial.eta": eta, "waves.enabled": waves})
 
 
@@ -206,8 +206,8 @@ def test_bench_outside_a_clone_says_where(tmp_path):
 
 def test_workload_is_the_sweep_file():
     a = harness.table2_config().to_dict()
-    b = jaxusv.load_config(ROOT / "sweeps" / "paper_waves.toml").to_dict()
-    assert a == b
+    b = jaxusv.load_config(ROOT / "sweeps" / "paper_waves.toml", {"simulation.integrator": "rk4"}).to_dict()
+    assert a == b  # with fixed steps: the kernel the peers share
 
 
 def test_peak_estimate():

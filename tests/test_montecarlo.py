@@ -49,7 +49,7 @@ def small(**extra):
 
 
 def cfg_with(mc_table=None, **sections):
-    raw = {"simulation": {"t_final": 1.0}, "montecarlo": mc_table or {}}
+    raw = {"simulation": {"t_final": 1.0, "integrator": "rk4"}, "montecarlo": mc_table or {}}
     raw.update(sections)
     return load_config(raw)
 

@@ -12,10 +12,11 @@ import pytest
 
 import jaxusv
 
+RK4 = {"simulation.integrator": "rk4"}  # the statement is about fixed 5 ms steps (the default is adaptive)
 CASES = [
-    ("paper_waves.toml", {"controller.law": "nttc"}, 0.1, 0.05, 0.02),
-    ("paper_waves.toml", {"controller.law": "rc"}, 0.1, 0.05, 0.02),
-    ("paper_calm.toml", {"simulation.t_final": 250.0, "controller.law": "nttc"}, 1.0, 0.1, 0.05),
+    ("paper_waves.toml", {**RK4, "controller.law": "nttc"}, 0.1, 0.05, 0.02),
+    ("paper_waves.toml", {**RK4, "controller.law": "rc"}, 0.1, 0.05, 0.02),
+    ("paper_calm.toml", {**RK4, "simulation.t_final": 250.0, "controller.law": "nttc"}, 1.0, 0.1, 0.05),
 ]
 
 

@@ -43,8 +43,14 @@ CONFIGS = {
 }
 
 
+def rk4(raw):
+    """``raw`` with fixed-step RK4, the integrator the reference implements (the default
+    "auto" is adaptive in continuous mode)."""
+    return {**raw, "simulation": {**raw.get("simulation", {}), "integrator": "rk4"}}
+
+
 def jax_run(raw, key=None):
-    cfg = load_config({**raw, "simulation": {**raw.get("simulation", {}), "record_every": 1}})
+    cfg = load_config(rk4({**raw, "simulation": {**raw.get("simulation", {}), "record_every": 1}}))
     s, p = build(cfg)
     return cfg, s, p, run_one(s, p, key if key is not None else trajectory_key(0, 0))
 
@@ -75,7 +81,7 @@ def test_rollout_with_waves_matches_reference():
     raw = {"simulation": {"t_final": 1.5}, "waves": {"enabled": True, "sigma": 5.0}, "trajectory": {"kind": "line"},
            "controller": {"law": "rc"}}
     key = trajectory_key(4, 2)
-    cfg = load_config(raw)
+    cfg = load_config(rk4(raw))
     # The wave force jaxusv applies over each step: its documented noise stream, fed to the reference.
     model = wv.discretise(wv.WaveParams(5.0, 0.1, 0.8, 1.0), cfg.simulation.dt)
     A_d, Q_d = ref.wave_discretization(5.0, 0.1, 0.8, 1.0, cfg.simulation.dt)
@@ -107,7 +113,7 @@ def test_solve_ivp_agrees_on_an_unsaturated_case():
 def test_law_matches_reference_at_random_states(name):
     """tau (unsaturated: tau_max = 1e9) and theta_hat_dot at 50 random points, incl. nu_re_dot (R5)."""
     raw = {**CONFIGS[name], "controller": {**CONFIGS[name].get("controller", {}), "tau_max": [1e9] * 3}}
-    cfg = load_config(raw)
+    cfg = load_config(rk4(raw))
     s, p = build(cfg)
     p = cast(p, "float64")
     S = ref._Setup(ref.merged(raw))

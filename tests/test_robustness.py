@@ -293,7 +293,7 @@ def test_command_line_keeps_compiled_kernels_between_runs(tmp_path):
     cache = tmp_path / "cache"
     env = {**os.environ, "JAXUSV_COMPILATION_CACHE": str(cache)}
     argv = [sys.executable, "-m", "jaxusv", "simulate", WAVES, "--out", str(tmp_path / "a"), "--quiet",
-            "--set", "simulation.t_final=2.0", "--set", "simulation.record_every=10"]
+            "--set", "simulation.t_final=2.0", "--set", "simulation.record_every=10", "--set", "simulation.integrator=rk4"]
     subprocess.run(argv, env=env, check=True, capture_output=True)
     assert any(p.name.startswith("jit_run_one") for p in cache.iterdir())
     off = tmp_path / "off"

@@ -10,6 +10,9 @@ from jaxusv.config import load_config
 from jaxusv.sim.scenario import build
 from jaxusv.sim.simulate import run_one, trajectory_key
 
+#: Fixed-step RK4: these tests check the fixed-step integrator (the default "auto" is adaptive in continuous mode).
+RK4 = {"simulation.integrator": "rk4"}
+
 # Inside the region, unsaturated, and no component of nu or delta_eta crosses zero
 # (|v|, |r| in D(nu) and sgn(delta_eta) in NTTC are kinks): a smooth closed loop.
 SMOOTH = {"trajectory.kind": "line", "initial.eta": [-0.5, 0.1, math.atan2(-0.1, 0.5) + 0.02],
@@ -18,7 +21,7 @@ SMOOTH = {"trajectory.kind": "line", "initial.eta": [-0.5, 0.1, math.atan2(-0.1,
 
 
 def final_state(changes, dt):
-    cfg = load_config(None, {**changes, "simulation.dt": dt})
+    cfg = load_config(None, {**RK4, **changes, "simulation.dt": dt})
     s, p = build(cfg, record=False)
     out = run_one(s, p, trajectory_key(0, 0))
     return np.concatenate([out.final.plant.eta, out.final.plant.nu, out.final.plant.theta_hat])
@@ -35,18 +38,18 @@ def test_rk4_is_fourth_order_on_a_smooth_case(law):
 
 def test_same_config_and_seed_is_bit_identical(paper_waves_path):
     ch = {"simulation.t_final": 2.0, "simulation.record_every": 10}
-    a = jaxusv.simulate(paper_waves_path, changes=ch)
-    b = jaxusv.simulate(paper_waves_path, changes=ch)
+    a = jaxusv.simulate(paper_waves_path, changes={**RK4, **ch})
+    b = jaxusv.simulate(paper_waves_path, changes={**RK4, **ch})
     for k in a.record:
         assert np.array_equal(a.record[k], b.record[k]), k
     for k in a.metrics:
         assert np.array_equal(a.metrics[k], b.metrics[k], equal_nan=True), k
-    c = jaxusv.simulate(paper_waves_path, changes={**ch, "simulation.seed": 1})
+    c = jaxusv.simulate(paper_waves_path, changes={**RK4, **ch, "simulation.seed": 1})
     assert not np.array_equal(a.record["eta"], c.record["eta"])
 
 
 def test_record_layout_and_time_grid(paper_waves_path):
-    res = jaxusv.simulate(paper_waves_path, changes={"simulation.t_final": 2.0, "simulation.record_every": 10})
+    res = jaxusv.simulate(paper_waves_path, changes={**RK4, "simulation.t_final": 2.0, "simulation.record_every": 10})
     n = 2.0 / 0.005 / 10 + 1
     assert res.record["t"].shape == (1, n)
     for k, width in [("eta", 3), ("nu", 3), ("tau", 3), ("delta_eta", 3), ("theta_hat", 8)]:
@@ -57,7 +60,7 @@ def test_record_layout_and_time_grid(paper_waves_path):
 
 
 def test_sampled_mode_holds_tau_over_each_period():
-    cfg = load_config(None, {**SMOOTH, "simulation.t_final": 0.1, "simulation.dt": 0.00125,
+    cfg = load_config(None, {**RK4, **SMOOTH, "simulation.t_final": 0.1, "simulation.dt": 0.00125,
                              "controller.sampling": "sampled", "controller.period": 0.005})
     res = jaxusv.simulate(cfg)
     tau = res.record["tau"][0, :-1].reshape(-1, 4, 3)  # 4 steps per period
@@ -69,8 +72,8 @@ def test_sampled_mode_holds_tau_over_each_period():
 def test_actuator_lag_is_first_order():
     T = 0.5
     ch = {"simulation.t_final": 0.5, "simulation.record_every": 1, "actuator.time_constant": [T, T, T]}
-    lag = jaxusv.simulate(None, changes=ch)
-    free = jaxusv.simulate(None, changes={**ch, "actuator.time_constant": [0.0, 0.0, 0.0]})
+    lag = jaxusv.simulate(None, changes={**RK4, **ch})
+    free = jaxusv.simulate(None, changes={**RK4, **ch, "actuator.time_constant": [0.0, 0.0, 0.0]})
     # Starting at 10 m off, tau_cmd saturates at +-tau_max: the lagged force follows 1 - exp(-t/T).
     t = lag.record["t"][0]
     cmd = free.record["tau"][0, 0]
@@ -80,7 +83,7 @@ def test_actuator_lag_is_first_order():
 
 
 def test_divergence_is_flagged_and_state_frozen():
-    cfg = load_config(None, {"simulation.t_final": 1.0, "simulation.divergence_bound": 0.05})
+    cfg = load_config(None, {**RK4, "simulation.t_final": 1.0, "simulation.divergence_bound": 0.05})
     res = jaxusv.simulate(cfg)
     assert bool(res.metrics["diverged"][0])
     assert np.all(np.isfinite(res.record["eta"]))
@@ -93,7 +96,7 @@ def test_user_trajectory_function():
         x0, y0 = 5 * jnp.cos(0.05 * t), 5 * jnp.sin(0.05 * t)
         return jnp.stack([x0, y0, jnp.arctan2(jnp.cos(0.05 * t), -jnp.sin(0.05 * t))])
 
-    res = jaxusv.simulate(None, changes={"simulation.t_final": 1.0, "initial.eta": [5.0, 0.0, 1.5707963]},
+    res = jaxusv.simulate(None, changes={**RK4, "simulation.t_final": 1.0, "initial.eta": [5.0, 0.0, 1.5707963]},
                           trajectory_fn=circle)
     d0 = res.record["delta_eta"][0, 0]
     np.testing.assert_allclose(d0, [0.0, 0.0, 0.0], atol=1e-6)
@@ -101,7 +104,7 @@ def test_user_trajectory_function():
 
 
 def test_los_on_the_centre_has_no_nan():
-    res = jaxusv.simulate(None, changes={"simulation.t_final": 0.1, "simulation.record_every": 1,
+    res = jaxusv.simulate(None, changes={**RK4, "simulation.t_final": 0.1, "simulation.record_every": 1,
                                          "initial.eta": [0.0, 0.0, 0.0], "trajectory.kind": "line"})
     assert np.all(np.isfinite(res.record["tau"])) and not bool(res.metrics["diverged"][0])
 
@@ -111,7 +114,7 @@ def test_block_length_does_not_change_any_number(paper_waves_path):
 
     from jaxusv.sim.scenario import build
 
-    cfg = load_config(paper_waves_path, {"simulation.t_final": 2.0, "simulation.record_every": 10})
+    cfg = load_config(paper_waves_path, {**RK4, "simulation.t_final": 2.0, "simulation.record_every": 10})
     s, p = build(cfg)
     key = trajectory_key(0, 0)
     a = run_one(s, p, key)  # blocks of record_every = 10 steps
@@ -126,7 +129,7 @@ def test_fixed_step_run_reports_the_fast_mode(paper_waves_path):
     from jaxusv.model import stability
     from jaxusv.sim.convergence import NOT_CONVERGED, format_status, status
 
-    cfg = load_config(paper_waves_path, {"simulation.t_final": 2.0, "simulation.record_every": 10})
+    cfg = load_config(paper_waves_path, {**RK4, "simulation.t_final": 2.0, "simulation.record_every": 10})
     s, p = build(cfg)
     m = run_one(s, p, trajectory_key(0, 0)).metrics
     st = status(s, m)

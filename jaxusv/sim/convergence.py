@@ -6,6 +6,12 @@ steps) and, in continuous mode, with the adaptive integrator, and reports how th
 final state and every input metric move.  The wave force is the same path at every
 level: it is generated on the base ``dt`` grid and held over the finer steps, so the
 study isolates the integration error from the noise realisation.
+
+With ``seeds > 1`` every level runs wave seeds 0..seeds-1 as one vmapped batch and
+reports Monte Carlo means with 95 % CIs; the change between levels is the paired
+per-seed difference (same sea at every level), mean +- CI.  This is the check of the
+physical modes (sampled law, actuator lag): how the means move as dt halves at a
+fixed control period or time constant.
 """
 from __future__ import annotations
 
@@ -14,8 +20,10 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
+from .. import stats
 from ..config import Config, ConfigError
 from ..model import stability
+from .batch import keys_for, run_batch, shared_axes
 from .rollout import Settings, integration
 from .scenario import params, settings
 from .simulate import run_one, trajectory_key
@@ -75,11 +83,41 @@ def format_status(st: Mapping) -> str:
     return f"input metrics: {st['status']} ({st['reason']})"
 
 
-def _row(s: Settings, cfg: Config, label: str) -> dict:
-    out = run_one(s, params(cfg), trajectory_key(cfg.simulation.seed, 0))
-    m = {k: np.asarray(getattr(out.metrics, k)) for k in QUANTITIES}
-    return {"label": label, "dt": s.dt, "integrator": "adaptive" if s.adaptive else "rk4",
-            "status": status(s, out.metrics)["status"], **m}
+#: Monte Carlo quantities of a multi-seed study (means over seeds; per dof where a vector).
+MC_QUANTITIES = ("rms_tau", "tau_total_variation", "in_region_fraction", "boundary_fraction", "final_delta_eta")
+
+
+def _row(s: Settings, cfg: Config, label: str, seeds: int = 1) -> dict:
+    base = {"label": label, "dt": s.dt, "integrator": "adaptive" if s.adaptive else "rk4"}
+    if seeds == 1:
+        out = run_one(s, params(cfg), trajectory_key(cfg.simulation.seed, 0))
+        m = {k: np.asarray(getattr(out.metrics, k)) for k in QUANTITIES}
+        return {**base, "status": status(s, out.metrics)["status"], **m}
+    p = params(cfg)
+    out = run_batch(s, shared_axes(p), p, keys_for(cfg.simulation.seed, np.arange(seeds)))
+    per_seed = {k: np.asarray(getattr(out.metrics, k), np.float64) for k in MC_QUANTITIES}
+    diverged = np.asarray(out.metrics.diverged)
+    return {**base, "status": status(s, out.metrics)["status"], "seeds": seeds,
+            "n_diverged": int(diverged.sum()), "diverged": diverged, "per_seed": per_seed,
+            **{k: _mean_ci(v[~diverged]) for k, v in per_seed.items()}}
+
+
+def _mean_ci(x) -> dict:
+    """{'mean', 'half_width'} per column of (n, ...) samples (95 % Student t)."""
+    x = x.reshape(x.shape[0], -1)
+    cols = [stats.mean_ci(x[:, j]) for j in range(x.shape[1])]
+    return {"mean": np.array([c[0] for c in cols]), "half_width": np.array([0.5 * (c[2] - c[1]) for c in cols])}
+
+
+def _paired_change(a: dict, b: dict) -> dict:
+    """Mean +- CI of the per-seed change b - a (both levels, same seas), and relative to a's mean."""
+    ok = ~(a["diverged"] | b["diverged"])
+    out = {"from_dt": a["dt"], "to_dt": b["dt"]}
+    for k in MC_QUANTITIES:
+        d = _mean_ci((b["per_seed"][k] - a["per_seed"][k])[ok])
+        ref = np.maximum(np.abs(a[k]["mean"]), 1e-300)
+        out[k] = {**d, "relative": d["mean"] / ref, "relative_half_width": d["half_width"] / ref}
+    return out
 
 
 #: The ladder of R15's study: the default step down to where RK4 follows the fast mode.
@@ -87,14 +125,17 @@ R15_DTS = (5e-3, 1e-3, 1e-4, 1e-5, 5e-6, 2.5e-6)
 
 
 def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Sequence[float]] = None,
-          adaptive: Optional[bool] = None) -> dict:
+          adaptive: Optional[bool] = None, seeds: int = 1) -> dict:
     """{'levels': [{label, dt, integrator, status, metrics...}], 'changes': [...], 'adaptive': row or None}.
 
     Fixed steps dt / 2^j (j < levels), or ``dts`` (each dividing ``simulation.dt``, which is
     the wave-hold interval; e.g. :data:`R15_DTS`).  ``adaptive`` (continuous mode only;
     default: when the config's ``simulation.integrator`` is ``"adaptive"``) adds the
     error-controlled run with the config's tolerances; each fixed level then carries its
-    relative difference from it (``rel_to_adaptive``)."""
+    relative difference from it (``rel_to_adaptive``).  ``seeds`` > 1: Monte Carlo means over
+    wave seeds 0..seeds-1 with 95 % CIs, and paired changes between levels (module doc)."""
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ConfigError(f"--seeds: must be a whole number >= 1, got {seeds!r}", key="--seeds")
     dt0 = cfg.simulation.dt
     dts = [dt0 / 2**j for j in range(levels)] if dts is None else list(dts)
     rows = []
@@ -105,7 +146,7 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
         c = cfg.updated({"simulation.dt": dt, "simulation.integrator": "rk4",
                          "simulation.record_every": cfg.simulation.record_every * int(round(hold))})
         s = dataclasses.replace(settings(c, record=False, wave_hold=int(round(hold))), **integration(c))
-        rows.append(_row(s, c, f"rk4 dt={dt:.6g}"))
+        rows.append(_row(s, c, f"rk4 dt={dt:.6g}", seeds))
         if progress:
             print(f"  dt = {dt:.6g} s done", flush=True)
     ref = None
@@ -114,17 +155,21 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
     if adaptive and cfg.controller.sampling == "continuous":
         c = cfg.updated({"simulation.integrator": "adaptive"})
         s = dataclasses.replace(settings(c, record=False), **integration(c))
-        ref = _row(s, c, f"adaptive {s.pair} rtol={s.rtol:g} atol={s.atol:g}")
-        for row in rows:
+        ref = _row(s, c, f"adaptive {s.pair} rtol={s.rtol:g} atol={s.atol:g}", seeds)
+        for row in rows if seeds == 1 else ():
             row["rel_to_adaptive"] = {k: np.abs(row[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-300)
                                       for k in ("rms_tau", "max_abs_tau", "tau_total_variation")}
         if progress:
             print("  adaptive done", flush=True)
     changes = []
-    for a, b in zip(rows, rows[1:]):
-        changes.append({"from_dt": a["dt"], "to_dt": b["dt"], **{k: np.abs(b[k] - a[k]) for k in QUANTITIES}})
+    for a, b in zip(rows, rows[1:] + ([ref] if ref is not None and seeds > 1 else [])):
+        if seeds > 1:
+            changes.append(_paired_change(a, b))
+        else:
+            changes.append({"from_dt": a["dt"], "to_dt": b["dt"], **{k: np.abs(b[k] - a[k]) for k in QUANTITIES}})
     return {"law": cfg.controller.law, "sampling": cfg.controller.sampling,
             "period": cfg.controller.period if cfg.controller.sampling == "sampled" else None,
+            "time_constant": list(cfg.actuator.time_constant), "seeds": seeds,
             "waves": cfg.waves.enabled, "t_final": cfg.simulation.t_final, "levels": rows, "changes": changes,
             "adaptive": ref}
 
@@ -134,9 +179,39 @@ def _fmt(v) -> str:
     return " ".join(f"{x:10.5g}" for x in v)
 
 
-def format_study(res: dict) -> str:
+def _mode(res: dict) -> str:
     mode = res["sampling"] + (f" (period {res['period']:g} s)" if res["period"] else "")
-    lines = [f"step-size study: law={res['law']} {mode} waves={res['waves']} t_final={res['t_final']:g} s"]
+    if any(res.get("time_constant") or ()):
+        mode += " lag T=" + "/".join(f"{T:g}" for T in res["time_constant"])
+    return mode
+
+
+def _pm(d: dict, scale: float = 1.0) -> str:
+    return " ".join(f"{m * scale:10.5g} ± {h * scale:<8.2g}" for m, h in zip(d["mean"], d["half_width"]))
+
+
+def format_mc_study(res: dict) -> str:
+    """The multi-seed study: per level, means ± 95 % CI; per halving, the paired change."""
+    lines = [f"step-size study over {res['seeds']} wave seeds: law={res['law']} {_mode(res)} waves={res['waves']} "
+             f"t_final={res['t_final']:g} s (mean ± 95 % CI; change = paired per-seed difference)"]
+    ref = res.get("adaptive")
+    rows = res["levels"] + ([ref] if ref else [])
+    for k in MC_QUANTITIES:
+        lines.append(f"{k}:")
+        for row in rows:
+            tag = f"dt={row['dt']:<10.6g}" if row["integrator"] == "rk4" else row["label"]
+            lines.append(f"  {tag} {_pm(row[k])}" + (f"   ({row['n_diverged']} diverged)" if row["n_diverged"] else ""))
+        for ch in res["changes"]:
+            lines.append(f"  change {ch['from_dt']:.4g}->{ch['to_dt']:.4g}: {_pm(ch[k])}   relative "
+                         + " ".join(f"{m:+.2%} ± {h:.2%}" for m, h in zip(ch[k]["relative"], ch[k]["relative_half_width"])))
+    lines.append("input metrics: " + "; ".join(f"{row['label']}: {row['status']}" for row in rows))
+    return "\n".join(lines)
+
+
+def format_study(res: dict) -> str:
+    if res.get("seeds", 1) > 1:
+        return format_mc_study(res)
+    lines = [f"step-size study: law={res['law']} {_mode(res)} waves={res['waves']} t_final={res['t_final']:g} s"]
     ref = res.get("adaptive")
     for k in QUANTITIES:
         lines.append(f"{k}:")
