@@ -193,6 +193,13 @@ def test_user_rc_reproduces_rc_through_montecarlo(tmp_path, capsys):
     # both record the convergence of their input metrics, and the user run printed it
     assert user.summary["convergence"]["user"]["status"] == rc.summary["convergence"]["rc"]["status"]
     assert convergence.format_status(user.summary["convergence"]["user"]) in capsys.readouterr().out
+    # a user law is not in the config: resuming without it (or with another) is refused, with it the run merges
+    with pytest.raises(jaxusv.io.OutputError, match="fingerprint"):
+        montecarlo.run(None, tmp_path / "user", resume=True)
+    with pytest.raises(jaxusv.io.OutputError, match="fingerprint"):
+        montecarlo.run(None, tmp_path / "user", resume=True, law_fn=lambda *a: rc_law(*a))
+    again = montecarlo.run(None, tmp_path / "user", resume=True, law_fn=rc_law)
+    _same_metrics(again.metrics["user"], user.metrics["user"], rtol=0, atol=0)
 
 
 def test_montecarlo_user_law_refuses_laws_it_cannot_run(tmp_path):

@@ -143,7 +143,8 @@ def user_law(law_fn: Callable) -> Callable:
     ``tau`` is the commanded input [N, N, N m] (the actuator lag, R14, and a sampled mode, R13,
     act on it as on the built-in laws'; no saturation is added); ``theta_hat_dot`` the rate of
     the 8 adaptive parameters the rollout integrates (zeros if the law adapts nothing).
-    ``delta_eta`` of the output is the region error of the state, as for the built-in laws."""
+    ``delta_eta`` of the output is the region error of the state, as for the built-in laws; the
+    ``max_nu_re`` diagnostic (R15) stays that of the built-in reference velocity (Eq. 12)."""
     def f(eta0_fn, vessel, traj, region, gains, t, eta, nu, theta_hat) -> LawOutput:
         eta = vec.of(eta, 3)
         dtype = jnp.result_type(eta[0])
