@@ -315,3 +315,17 @@ def test_numba_ziggurat_normals():
     assert stats.kstest(z, "norm").pvalue > 1e-4
     tail = np.mean(np.abs(z) > numba_peer.ZIG_R)  # the ziggurat's tail branch
     assert tail == pytest.approx(2 * stats.norm.sf(numba_peer.ZIG_R), rel=0.25)
+
+
+def test_converged_mode_benchmark_prints_the_cost_ratio(capsys):
+    """python -m benchmarks.converged: both integrators on the same seeds in one process, the
+    step counts from the adaptive run's own counters, and the ratio of the wall times."""
+    from benchmarks import converged
+
+    res = converged.measure("rc", 2, 0.5, 1e-8, 1e-8, "dopri5", repeat=1)
+    fixed, adapt = res["rows"].values()
+    assert fixed["steps_accepted"] == 100 and fixed["steps_rejected"] == 0  # 0.5 s / 5 ms
+    assert adapt["steps_accepted"] > 100 and 0 <= adapt["lockstep_waste"] < 1
+    assert res["cost_ratio"] == pytest.approx(adapt["wall_s"] / fixed["wall_s"])
+    np.testing.assert_allclose(adapt["rms_tau_mean"], fixed["rms_tau_mean"], rtol=0.5)  # same scenario, same seas
+    assert "cost ratio (wall, adaptive / fixed step)" in converged.format_result(res)
