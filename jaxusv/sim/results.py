@@ -198,7 +198,7 @@ def to_xarray(result):
     if t is not None:
         coords["time"] = time_coord(t)
     cfg = result.config
-    attrs = {"kind": "simulate", "law": cfg.controller.law, "sampling": cfg.controller.sampling,
+    attrs = {"kind": "simulate", "law": result.law or cfg.controller.law, "sampling": cfg.controller.sampling,
              "dt": cfg.simulation.dt, "t_final": cfg.simulation.t_final, "precision": cfg.simulation.precision,
              "waves": int(cfg.waves.enabled), "seed": result.seeds[i]}
     if cfg.controller.sampling == "sampled":
