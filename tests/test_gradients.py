@@ -236,3 +236,21 @@ def test_es_quotients_are_directional_derivatives(grads):
     assert smooth.sum() >= pb.n - 1, (q[H], q[H / 4])
     np.testing.assert_allclose(q[H][smooth], ad[smooth], rtol=1e-3, atol=1e-5 * scale)
     assert es["estimator"] == "es" and es["rollouts"] == (2 * pb.n + 1) * 2
+
+
+def test_auto_mode_with_actuator_lag():
+    """The actuator-lag mode (continuous law, R14) tunes with the default mode: "auto" takes the
+    pathwise estimate (no fallback) and it agrees with central differences at h and h/4.
+    RC (beta, eps free) keeps it cheap; the sampled mode's laws are checked above."""
+    pb = _problem("rc", t_final=1.0, **{"controller.sampling": "continuous",
+                                        "actuator.time_constant": [0.05, 0.05, 0.05]})
+    assert pb.settings.lag and not pb.settings.adaptive  # "auto" integrates the lag mode with RK4
+    smp = tu.training_samples(pb, 0)
+    z = pb.space.z0
+    auto = _grad(pb, z, smp, "auto")
+    assert auto["estimator"] in ("forward", "reverse") and auto["fallback_reason"] is None, auto
+    fd, fd4 = _fd(pb, z, smp, H), _fd(pb, z, smp, H / 4)
+    scale = np.abs(auto["grad"]).max()
+    assert scale > 0 and np.all(np.isfinite(auto["grad"]))
+    np.testing.assert_allclose(fd["grad"], fd4["grad"], rtol=1e-4, atol=1e-6 * scale)  # no kink straddled
+    np.testing.assert_allclose(fd["grad"], auto["grad"], rtol=1e-4, atol=1e-6 * scale)
