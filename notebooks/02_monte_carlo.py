@@ -62,14 +62,13 @@ def show(fig, dpi=110):
     display(Image(buf.getvalue()))
 
 
-def mc_config(mode="continuous", **montecarlo_keys):
-    """The waves scenario of Table 2 with a [montecarlo] section, integrated by fixed 5 ms RK4
-    steps: the continuous law's input metrics are then NOT converged (docs/MODEL.md R15; the
-    summary says so), but the seed-to-seed spread and the region behaviour this notebook shows
-    are, and converged (adaptive) Monte Carlo costs ~100x more: remove the integrator line for it."""
+def mc_config(mode="continuous_rk4", **montecarlo_keys):
+    """The waves scenario of Table 2 with a [montecarlo] section.  The default mode is the
+    continuous law on fixed 5 ms RK4 steps: its input metrics are NOT converged (docs/MODEL.md
+    R15; the summary says so), but the seed-to-seed spread and the region behaviour this
+    notebook shows are, and the converged mode ("converged", adaptive) costs ~100x more."""
     base = reproduce.scenario("waves", "nttc", mode, size=size)
     raw = copy.deepcopy(dict(base.raw))
-    raw["simulation"] = {**raw.get("simulation", {}), "integrator": "rk4"}
     raw["montecarlo"] = {"seeds": SEEDS, "laws": ["rc", "nttc"], "lane": LANE, **montecarlo_keys}
     return load_config(raw)
 

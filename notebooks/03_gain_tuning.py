@@ -65,13 +65,12 @@ def show(fig, dpi=80):
 # ## 1. Monte Carlo over a `K_s` grid (NTTC, waves)
 
 # %%
-base = reproduce.scenario("waves", "nttc", size=size)
+base = reproduce.scenario("waves", "nttc", "continuous_rk4", size=size)
 kb = np.asarray(base.controller.ks_bound(base.region))
 factors = [1.0, 1.25, 1.5, 2.0, 3.0] if not small else [1.0, 2.0]
 raw = copy.deepcopy(dict(base.raw))
-# fixed 5 ms RK4: cheap, and the K_s trend is visible; the continuous law's input metrics are then
-# not converged (docs/MODEL.md R15), the converged (adaptive) grid costs ~100x more
-raw["simulation"] = {**raw.get("simulation", {}), "integrator": "rk4"}
+# mode "continuous_rk4": fixed 5 ms steps, cheap, and the K_s trend is visible; the continuous law's
+# input metrics are then not converged (docs/MODEL.md R15), the converged (adaptive) grid costs ~100x more
 raw["montecarlo"] = {"seeds": SEEDS, "laws": ["nttc"], "lane": size.lane,
                      "grid": {"ks": [list(f * kb) for f in factors]}}
 grid = montecarlo.run(load_config(raw), OUT / "ks_grid", force=True)
