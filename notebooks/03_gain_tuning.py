@@ -101,8 +101,8 @@ ax.set_ylabel("distance from the centre [m]")
 ax2 = ax.twinx()
 ax2.plot(f, irf, "s:", color="tab:green", label="in-region fraction")
 ax2.set_ylabel("in-region fraction")
-ax.legend(loc="upper right", fontsize=8)
-ax2.legend(loc="center right", fontsize=8)
+ax.legend(loc="upper right", fontsize=9)
+ax2.legend(loc="center right", fontsize=9)
 show(fig)
 
 # %% [markdown]

@@ -260,8 +260,16 @@ def test_every_figure_function_renders(tmp_path):
         assert fig.axes, name
         for ax in fig.axes:
             assert ax.get_xlabel() or ax.get_ylabel() or name == "zoom", name
+            # a reviewer reads them: tick labels, legends and annotations at 9 pt or more
+            texts = ax.get_xticklabels() + ax.get_yticklabels() + ax.texts
+            texts += ax.get_legend().get_texts() if ax.get_legend() else []
+            assert min((t.get_fontsize() for t in texts), default=9) >= 9, name
         plots.save(fig, tmp_path / f"{name}.png", dpi=50)
         assert (tmp_path / f"{name}.png").read_bytes().startswith(PNG)
+    # held (sampled) inputs are drawn as steps, continuous ones as lines
+    assert {ln.get_drawstyle() for ax in figs["inp"].axes for ln in ax.get_lines()[:1]} == {"default"}
+    held = plots.inputs(rc, held=True)
+    assert {ln.get_drawstyle() for ax in held.axes for ln in ax.get_lines()[:1]} == {"steps-post"}
     # the empty zoom window says so instead of failing
     texts = [t.get_text() for ax in figs["zoom"].axes for t in ax.texts]
     assert any("no data" in t for t in texts)

@@ -82,7 +82,7 @@ def _trajectory_axes(ax, s: Series, label: str, style: dict, circles_at=(), ship
     ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3)
     if legend:
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="best", fontsize=9)
 
 
 def _window(s: Series, x_range, pad: float = 1.0):
@@ -113,7 +113,7 @@ def trajectory_zooms(run, label: Optional[str] = None, zooms=PAPER_ZOOMS, title:
     for tj, a, b in centre_jumps(s):
         ylo = min(s.eta0[:, 1].min(), s.eta[:, 1].min())
         ax.annotate(f"centre jumps {np.hypot(*(b - a)):.0f} m\nat t = {tj:g} s (R3)", xy=(b[0], (a[1] + b[1]) / 2),
-                    xytext=(s.eta0[0, 0], (a[1] + b[1]) / 2 + 0.6 * (ylo - (a[1] + b[1]) / 2)), fontsize=8,
+                    xytext=(s.eta0[0, 0], (a[1] + b[1]) / 2 + 0.6 * (ylo - (a[1] + b[1]) / 2)), fontsize=9,
                     arrowprops=dict(arrowstyle="->", lw=0.7))
     letters = "bcdefg"
     for j, xr in enumerate(zooms):
@@ -147,7 +147,7 @@ def trajectory_snapshots(run, label: Optional[str] = None, times=PAPER_SNAPSHOTS
                      ship_scale=ship_scale, edges=False)
     for w in times:
         k = _index_at(s.t, w)
-        ax.annotate(f"{w:g} s", s.eta0[k, :2] + [0, s.radius + 0.6], ha="center", fontsize=8)
+        ax.annotate(f"{w:g} s", s.eta0[k, :2] + [0, s.radius + 0.6], ha="center", fontsize=9)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(title or f"Tracking under waves, {label}: region circle and ship at t = "
                  + ", ".join(f"{w:g}" for w in times) + " s")
@@ -169,7 +169,7 @@ def yaw(runs, title: Optional[str] = None) -> Figure:
         ax.plot(s.t, (psi0u + s.delta_eta[:, 2]) * DEG, label=f"ship yaw ψ ({label})", **_style(label, i))
         ax.set_ylabel("yaw [deg]")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="best", fontsize=9)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title or "Yaw and desired-yaw band")
     return fig
@@ -201,7 +201,7 @@ def error(runs, component: int, title: Optional[str] = None, band: float = 0.95,
     ax.set_xlabel("t [s]")
     ax.set_ylabel(f"{name} [{unit}]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=9)
     ax.set_title(title or f"{name} (clipped to ±{lim:.3g} {unit}; the start lies outside)")
     return fig
 
@@ -218,27 +218,34 @@ def velocities(runs, title: Optional[str] = None) -> Figure:
         ax.set_ylabel(f"{name.split(' ', 1)[1]} [{unit}]")
         ax.set_title(name, fontsize=9, loc="left")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="upper right", fontsize=9)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title or "Velocities")
     return fig
 
 
-def inputs(run, label: Optional[str] = None, title: Optional[str] = None, note: Optional[str] = None) -> Figure:
+def inputs(run, label: Optional[str] = None, title: Optional[str] = None, note: Optional[str] = None,
+           held: Optional[bool] = None) -> Figure:
     """Figures 11-12, 15, 18: tau_u, tau_v, tau_r against time with the saturation limits.
-    ``note`` (e.g. the sampling mode and recording interval) is printed under the title."""
+    ``note`` (e.g. the sampling mode and recording interval) is printed under the title.
+    ``held``: draw the inputs as steps (a sampled law's output, held over its period);
+    default: when the run's config is in sampled mode."""
     s = series(run)
     label = label or (s.law or "run").upper()
     fig = Figure(figsize=(11, 7.5), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
     names = (("τ_u", "N"), ("τ_v", "N"), ("τ_r", "N m"))
+    if held is None:
+        cfg = getattr(run, "config", None)
+        held = cfg is not None and cfg.controller.sampling == "sampled"
     for j, (ax, (name, unit)) in enumerate(zip(axes, names)):
-        ax.plot(s.t, s.tau[:, j], lw=0.6, color=_style(label, 0)["color"], label=f"{name} ({label})")
+        ax.plot(s.t, s.tau[:, j], lw=0.6, color=_style(label, 0)["color"], label=f"{name} ({label})",
+                drawstyle="steps-post" if held else "default")
         for sgn in (1, -1):
             ax.axhline(sgn * s.tau_max[j], color="k", ls=":", lw=0.8, label="saturation" if sgn > 0 else None)
         ax.set_ylabel(f"{name} [{unit}]")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="upper right", fontsize=9)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle((title or f"Control inputs, {label}") + (f"\n{note}" if note else ""))
     return fig
@@ -269,7 +276,7 @@ def pose_errors(runs, label: Optional[str] = None, title: Optional[str] = None, 
         ax.set_ylim(-lim if signed else 0, lim)
         ax.set_ylabel(name)
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="upper right", fontsize=9)
     axes[-1].set_xlabel("t [s]")
     names = ", ".join(rs)
     fig.suptitle(title or f"Pose errors, {names} (axes clipped; the start lies outside)")
@@ -307,7 +314,7 @@ def relative_position(runs, boxes: Optional[Mapping] = None, t_from: float = 0.0
     ax.set_xlabel("δx [m]")
     ax.set_ylabel("δy [m]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", fontsize=7.5)
+    ax.legend(loc="upper left", fontsize=9)
     ax.set_title(title or "Ship position relative to the region centre (dot: end)", fontsize=10)
     return fig
 
@@ -340,7 +347,7 @@ def estimates(runs, theta_true=None, title: Optional[str] = None) -> Figure:
         ax.set_ylabel(f"θ̂ {THETA_LABELS[j]}")
         ax.grid(True, alpha=0.3)
         if j == 0:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=9)
     for ax in (axes[3], axes[7]):
         ax.set_xlabel("t [s]")
     fig.suptitle(title or "Adaptive parameter estimates θ̂ (symmetric log scale, linear within ±1)")
