@@ -86,48 +86,41 @@ def _input_terms(acc: Accumulator, tau):
             tuple(v + jnp.where(acc.started, jnp.abs(ti - p), 0.0) for v, ti, p in zip(acc.tv, tau, acc.prev_tau)))
 
 
-def accumulate(acc: Accumulator, region, kp, t, tau, d, diverged) -> Accumulator:
-    """Add step k (state at t_k, applied input tau_k, error delta_eta_k)."""
-    d_L, inside, boundary, first, after = _flags(region, acc.first_entry, t, d)
-    one = lambda b: b.astype(jnp.int32)
+def _add(acc: Accumulator, flags, tau, tau2, potential, weigh) -> Accumulator:
+    """The accumulator after one step or substep: ``flags`` from :func:`_flags`, ``tau`` at
+    its start, ``tau2`` (3) and ``potential`` what it adds to the sums of tau_i^2 and P,
+    ``weigh(flag)`` what a true flag adds to the counters (1, or the substep's length)."""
+    _, inside, boundary, first, after = flags
     max_abs_tau, tv = _input_terms(acc, tau)
     return Accumulator(
-        sum_tau2=tuple(s + ti**2 for s, ti in zip(acc.sum_tau2, tau)),
+        sum_tau2=tuple(s + q for s, q in zip(acc.sum_tau2, tau2)),
         max_abs_tau=max_abs_tau,
         tv=tv,
         prev_tau=tuple(tau),
-        sum_potential=acc.sum_potential + rg.potential(region, kp, d_L),
-        n_inside=acc.n_inside + one(inside),
-        n_boundary=acc.n_boundary + one(boundary),
+        sum_potential=acc.sum_potential + potential,
+        n_inside=acc.n_inside + weigh(inside),
+        n_boundary=acc.n_boundary + weigh(boundary),
         first_entry=first,
-        n_after=acc.n_after + one(after),
-        n_inside_after=acc.n_inside_after + one(inside & after),
+        n_after=acc.n_after + weigh(after),
+        n_inside_after=acc.n_inside_after + weigh(inside & after),
         started=jnp.array(True),
         max_nu_re=acc.max_nu_re,
     )
+
+
+def accumulate(acc: Accumulator, region, kp, t, tau, d, diverged) -> Accumulator:
+    """Add step k (state at t_k, applied input tau_k, error delta_eta_k)."""
+    flags = _flags(region, acc.first_entry, t, d)
+    return _add(acc, flags, tau, tuple(ti**2 for ti in tau), rg.potential(region, kp, flags[0]),
+                lambda b: b.astype(jnp.int32))
 
 
 def accumulate_span(acc: Accumulator, region, t, h, tau, d, int_tau2, int_potential) -> Accumulator:
     """Add the substep [t, t + h] of an adaptive run: tau, d at its start, ``int_tau2``
     (3) and ``int_potential`` its integrals of tau_i^2 and P (accumulator from
     ``init_accumulator(dtype, timed=True)``)."""
-    _, inside, boundary, first, after = _flags(region, acc.first_entry, t, d)
-    span = lambda b: jnp.where(b, h, 0.0)
-    max_abs_tau, tv = _input_terms(acc, tau)
-    return Accumulator(
-        sum_tau2=tuple(s + q for s, q in zip(acc.sum_tau2, int_tau2)),
-        max_abs_tau=max_abs_tau,
-        tv=tv,
-        prev_tau=tuple(tau),
-        sum_potential=acc.sum_potential + int_potential,
-        n_inside=acc.n_inside + span(inside),
-        n_boundary=acc.n_boundary + span(boundary),
-        first_entry=first,
-        n_after=acc.n_after + span(after),
-        n_inside_after=acc.n_inside_after + span(inside & after),
-        started=jnp.array(True),
-        max_nu_re=acc.max_nu_re,
-    )
+    return _add(acc, _flags(region, acc.first_entry, t, d), tau, int_tau2, int_potential,
+                lambda b: jnp.where(b, h, 0.0))
 
 
 def finalise(acc: Accumulator, n_steps, t_final: float, eta_N, d_N, diverged, steps=None) -> Metrics:
