@@ -272,12 +272,14 @@ class Config:
         """The integrator a run uses, ``"adaptive"`` or ``"rk4"``: ``simulation.integrator``
         with ``"auto"`` resolved (R15).  The continuous law without an actuator lag has the
         fast saturation-bounded mode, which only error control resolves at a bearable cost;
-        the held law (sampled mode) and a lag filter it, and fixed steps of dt serve."""
+        the held law (sampled mode) and a lag filter it, and fixed steps of dt serve.  Sampled
+        mode always steps RK4 at dt (R13), whatever ``simulation.integrator`` says."""
         chosen = self.simulation.integrator
+        if self.controller.sampling != "continuous":
+            return "rk4"
         if chosen != "auto":
             return chosen
-        lag = any(T > 0 for T in self.actuator.time_constant)
-        return "adaptive" if self.controller.sampling == "continuous" and not lag else "rk4"
+        return "rk4" if any(T > 0 for T in self.actuator.time_constant) else "adaptive"
 
     def to_dict(self) -> dict:
         """The fully resolved config (every key, defaults filled in), TOML layout."""

@@ -170,7 +170,8 @@ def test_auto_is_the_default_and_picks_the_integrator_by_mode():
              ({"controller.sampling": "sampled"}, "rk4"),
              ({"actuator.time_constant": [0.1, 0.0, 0.0]}, "rk4"),
              ({"simulation.integrator": "rk4"}, "rk4"),
-             ({"simulation.integrator": "adaptive", "actuator.time_constant": [0.1, 0.1, 0.1]}, "adaptive")]
+             ({"simulation.integrator": "adaptive", "actuator.time_constant": [0.1, 0.1, 0.1]}, "adaptive"),
+             ({"simulation.integrator": "adaptive", "controller.sampling": "sampled"}, "rk4")]  # R13: held law
     for changes, want in cases:
         cfg = load_config(None, changes)
         assert cfg.integrator() == want, changes
