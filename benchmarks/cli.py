@@ -38,7 +38,9 @@ def run(args) -> int:
     """Run the benchmark for the parsed ``jaxusv bench`` arguments; print the table."""
     check(args)
     changes = parse_assignments(args.changes)
-    cfg = load_config(args.config, {**FIXED_STEP, **changes}) if args.config else table2_config(changes)
+    cfg = load_config(args.config, changes) if args.config else table2_config(changes)
+    if cfg.simulation.integrator == "auto":  # what "auto" would pick in continuous mode is not the peers' kernel
+        cfg = cfg.updated(FIXED_STEP)
     if cfg.integrator() != "rk4":
         raise ConfigError("simulation.integrator: jaxusv bench times the fixed-step RK4 kernel the peers share; "
                           "time the adaptive integrator with python -m benchmarks.converged", key="simulation.integrator")

@@ -329,3 +329,16 @@ def test_converged_mode_benchmark_prints_the_cost_ratio(capsys):
     assert res["cost_ratio"] == pytest.approx(adapt["wall_s"] / fixed["wall_s"])
     np.testing.assert_allclose(adapt["rms_tau_mean"], fixed["rms_tau_mean"], rtol=0.5)  # same scenario, same seas
     assert "cost ratio (wall, adaptive / fixed step)" in converged.format_result(res)
+
+
+def test_bench_times_the_fixed_step_kernel_only(tmp_path, capsys):
+    """A config that leaves the integrator to "auto" is benchmarked on fixed steps (the peers'
+    kernel); one that asks for the adaptive integrator, in the file or by --set, is refused in
+    one line naming the key, not silently replaced."""
+    path = tmp_path / "adaptive.toml"
+    path.write_text('[simulation]\nintegrator = "adaptive"\n')
+    for argv in (["bench", str(path), "--quick", "--quiet"],
+                 ["bench", "--quick", "--quiet", "--set", "simulation.integrator=adaptive"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "simulation.integrator" in err and "benchmarks.converged" in err
