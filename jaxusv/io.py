@@ -207,7 +207,7 @@ def write_run(out_dir, result, extra: dict | None = None) -> None:
         "kind": "simulate",
         "mode": {"sampling": cfg.controller.sampling, "dt": cfg.simulation.dt,
                  "period": cfg.controller.period if cfg.controller.sampling == "sampled" else None,
-                 "precision": cfg.simulation.precision, "law": getattr(result, "law", "") or cfg.controller.law,
+                 "precision": cfg.simulation.precision, "law": result.law or cfg.controller.law,
                  "integrator": cfg.integrator()},
         "n_trajectories": len(result.seeds),
         "trajectories": [dict(index=i, seed=s, **m) for i, (s, m) in enumerate(zip(result.seeds, per_trajectory(result.metrics)))],

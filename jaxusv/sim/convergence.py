@@ -112,7 +112,7 @@ def _mean_ci(x) -> dict:
 def _paired_change(a: dict, b: dict) -> dict:
     """Mean +- CI of the per-seed change b - a (both levels, same seas), and relative to a's mean."""
     ok = ~(a["diverged"] | b["diverged"])
-    out = {"from_dt": a["dt"], "to_dt": b["dt"]}
+    out = {"from_dt": a["dt"], "to_dt": b["dt"], "to": b["label"]}
     for k in MC_QUANTITIES:
         d = _mean_ci((b["per_seed"][k] - a["per_seed"][k])[ok])
         ref = np.maximum(np.abs(a[k]["mean"]), 1e-300)
@@ -156,9 +156,10 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
         c = cfg.updated({"simulation.integrator": "adaptive"})
         s = dataclasses.replace(settings(c, record=False), **integration(c))
         ref = _row(s, c, f"adaptive {s.pair} rtol={s.rtol:g} atol={s.atol:g}", seeds)
-        for row in rows if seeds == 1 else ():
-            row["rel_to_adaptive"] = {k: np.abs(row[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-300)
-                                      for k in ("rms_tau", "max_abs_tau", "tau_total_variation")}
+        if seeds == 1:  # (over seeds, the paired changes below compare with it)
+            for row in rows:
+                row["rel_to_adaptive"] = {k: np.abs(row[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-300)
+                                          for k in ("rms_tau", "max_abs_tau", "tau_total_variation")}
         if progress:
             print("  adaptive done", flush=True)
     changes = []
@@ -186,8 +187,8 @@ def _mode(res: dict) -> str:
     return mode
 
 
-def _pm(d: dict, scale: float = 1.0) -> str:
-    return " ".join(f"{m * scale:10.5g} ± {h * scale:<8.2g}" for m, h in zip(d["mean"], d["half_width"]))
+def _pm(d: dict) -> str:
+    return " ".join(f"{m:10.5g} ± {h:<8.2g}" for m, h in zip(d["mean"], d["half_width"]))
 
 
 def format_mc_study(res: dict) -> str:
@@ -202,7 +203,8 @@ def format_mc_study(res: dict) -> str:
             tag = f"dt={row['dt']:<10.6g}" if row["integrator"] == "rk4" else row["label"]
             lines.append(f"  {tag} {_pm(row[k])}" + (f"   ({row['n_diverged']} diverged)" if row["n_diverged"] else ""))
         for ch in res["changes"]:
-            lines.append(f"  change {ch['from_dt']:.4g}->{ch['to_dt']:.4g}: {_pm(ch[k])}   relative "
+            to = f"{ch['to_dt']:.4g}" if ch["to"].startswith("rk4") else "adaptive"
+            lines.append(f"  change {ch['from_dt']:.4g}->{to}: {_pm(ch[k])}   relative "
                          + " ".join(f"{m:+.2%} ± {h:.2%}" for m, h in zip(ch[k]["relative"], ch[k]["relative_half_width"])))
     lines.append("input metrics: " + "; ".join(f"{row['label']}: {row['status']}" for row in rows))
     return "\n".join(lines)
