@@ -327,7 +327,9 @@ def test_converged_mode_benchmark_prints_the_cost_ratio(capsys):
     assert fixed["steps_accepted"] == 100 and fixed["steps_rejected"] == 0  # 0.5 s / 5 ms
     assert adapt["steps_accepted"] > 100 and 0 <= adapt["lockstep_waste"] < 1
     assert res["cost_ratio"] == pytest.approx(adapt["wall_s"] / fixed["wall_s"])
-    np.testing.assert_allclose(adapt["rms_tau_mean"], fixed["rms_tau_mean"], rtol=0.5)  # same scenario, same seas
+    # same scenario and seas, but the 5 ms run chatters on the fast mode (R15: +40 % / +135 % on
+    # tau_v / tau_r over 200 s), so only the scale can agree: a check that both ran the same case
+    np.testing.assert_allclose(adapt["rms_tau_mean"], fixed["rms_tau_mean"], rtol=0.5)
     assert "cost ratio (wall, adaptive / fixed step)" in converged.format_result(res)
 
 
