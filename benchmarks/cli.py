@@ -41,7 +41,7 @@ def run(args) -> int:
     cfg = load_config(args.config, changes) if args.config else table2_config(changes)
     if cfg.simulation.integrator == "auto":  # what "auto" would pick in continuous mode is not the peers' kernel
         cfg = cfg.updated(FIXED_STEP)
-    if cfg.integrator() != "rk4":
+    if cfg.integrator().name != "rk4":
         raise ConfigError("simulation.integrator: jaxusv bench times the fixed-step RK4 kernel the peers share; "
                           "time the adaptive integrator with python -m benchmarks.converged", key="simulation.integrator")
     horizons = args.horizons

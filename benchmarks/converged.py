@@ -58,6 +58,7 @@ def measure(law: str, seeds: int, t_final: float, rtol: float, atol: float, pair
     from jaxusv.config import load_config
     from jaxusv.sim.adaptive import PAIRS
     from jaxusv.sim.batch import keys_for, shared_axes
+    from jaxusv.sim.integrators import RK4, Adaptive
     from jaxusv.sim.scenario import build
 
     cfg = load_config(SCENARIO, {"controller.law": law, "simulation.t_final": t_final, "simulation.seed": seed})
@@ -65,8 +66,8 @@ def measure(law: str, seeds: int, t_final: float, rtol: float, atol: float, pair
     keys, axes = keys_for(seed, np.arange(seeds)), shared_axes(p)
     n = s.n_steps
     rows = {}
-    for name, st in (("rk4 dt=5ms", dataclasses.replace(s, integrator="rk4")),
-                     ("adaptive", dataclasses.replace(s, integrator="adaptive", pair=pair, rtol=rtol, atol=atol,
+    for name, st in (("rk4 dt=5ms", dataclasses.replace(s, integrator=RK4())),
+                     ("adaptive", dataclasses.replace(s, integrator=Adaptive(pair=pair, rtol=rtol, atol=atol),
                                                       lane_axis="lanes"))):
         out, compile_s, wall_s = _run(st, p, keys, axes, 1 if st.adaptive else repeat)
         m = out.metrics

@@ -17,6 +17,10 @@ before its first JAX computation (the ``jaxusv`` command line does this itself):
 __version__ = "0.1.0"
 
 from .config import Config, ConfigError, load_config
+from .laws import NTTC, RC
+from .model.law import Law, LawContext
+from .sim.integrators import RK4, Adaptive
 from .sim.simulate import Result, simulate, trajectory_key
 
-__all__ = ["Config", "ConfigError", "load_config", "simulate", "Result", "trajectory_key", "__version__"]
+__all__ = ["Config", "ConfigError", "load_config", "simulate", "Result", "trajectory_key", "Law", "LawContext",
+           "RC", "NTTC", "RK4", "Adaptive", "__version__"]

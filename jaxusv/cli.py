@@ -75,14 +75,15 @@ def cmd_simulate(args) -> int:
     from .sim.scenario import settings
 
     cfg = _load(args)
+    s = settings(cfg, record=False)  # the law and the integrator, resolved and checked before anything is written
     out = prepare_dir(args.out, args.force)
     res = simulate(cfg)
-    conv = status(settings(cfg, record=False), res.metrics)  # does this number belong to the model or to dt?
+    conv = status(s, res.metrics)  # does this number belong to the model or to dt?
     write_run(out, res, {"convergence": conv})
     if not args.quiet:
         m = res.metrics
         fmt = lambda a: "[" + ", ".join(f"{x:.4g}" for x in a) + "]"
-        print(f"{cfg.controller.law} {cfg.controller.sampling} dt={cfg.simulation.dt:g}s "
+        print(f"{res.law} {cfg.controller.sampling} dt={cfg.simulation.dt:g}s "
               f"t_final={cfg.simulation.t_final:g}s: rms_tau={fmt(m['rms_tau'][0])} "
               f"in_region={m['in_region_fraction'][0]:.3f} wall={res.wall_time_s:.2f}s "
               f"(compile {res.compile_time_s:.2f}s) -> {out}")

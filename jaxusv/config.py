@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Any, Mapping, Optional, Union
 
 
 from .model import vessel as vs
+from .sim import integrators
 from .validate import ConfigError, check_number, check_value, key_name, plain, show  # noqa: F401 (re-exported)
 
 PI = math.pi
@@ -85,9 +87,19 @@ class Region:
         return (self.radius, self.radius, self.yaw_bound)
 
 
+#: The built-in control laws; ``controller.law`` may also name a ``jaxusv.Law`` as "module:attribute".
+BUILTIN_LAWS = ("nttc", "rc")
+_LAW_SPEC = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
+
+
+def is_law_spec(text: str) -> bool:
+    """Whether ``text`` has the form "module:attribute" of a user law."""
+    return isinstance(text, str) and bool(_LAW_SPEC.match(text))
+
+
 @dataclass(frozen=True)
 class Controller:
-    law: str = _opt("nttc", choices=("nttc", "rc"))
+    law: str = _opt("nttc")  # "nttc" | "rc" | "module:attribute" naming a jaxusv.Law
     kp: tuple = _vec(3, (2.0, 2.0, 400.0), positive=True)
     eps: float = _opt(5.0, positive=True)
     beta: tuple = _vec(3, (10.0, 10.0, 1000.0), positive=True)
@@ -98,6 +110,8 @@ class Controller:
     tau_max: tuple = _vec(3, (20.0, 15.0, 15.0), positive=True)
     sampling: str = _opt("continuous", choices=("continuous", "sampled"))  # R13
     period: float = _opt(0.005, positive=True)
+    # [controller.params]: a user law's params by name (checked against the law's defaults by jaxusv.laws)
+    params: Mapping[str, Any] = field(default_factory=dict)
 
     def ks_bound(self, region: Region) -> tuple:
         return tuple(math.log1p(o) / (R - s) for o, s, R in zip(self.omega, self.sigma, region.bounds()))
@@ -149,7 +163,7 @@ def parse_section(name: str, cls: type, raw: Any):
     if hasattr(cls, "from_table"):  # sections with their own layout (e.g. [montecarlo])
         return cls.from_table(name, raw)
     hints = typing.get_type_hints(cls)
-    fields = {key_name(f): f for f in dataclasses.fields(cls) if f.name != "overrides"}
+    fields = {key_name(f): f for f in dataclasses.fields(cls) if f.name not in ("overrides", "params")}
     values, overrides = {}, {}
     for key, value in raw.items():
         where = f"{name}.{key}"
@@ -163,12 +177,27 @@ def parse_section(name: str, cls: type, raw: Any):
             values[f.name] = check_value(where, value, f, hint)
         elif cls is Vessel and key in vs.COEFFICIENTS:
             overrides[key] = check_number(where, value, float, {})
+        elif cls is Controller and key == "params":
+            values["params"] = _law_params(where, value)
         else:
-            allowed = list(fields) + (list(vs.COEFFICIENTS) if cls is Vessel else [])
+            allowed = list(fields) + (list(vs.COEFFICIENTS) if cls is Vessel else []) + (["params"] if cls is Controller else [])
             raise ConfigError(f"{where}: unknown key; allowed keys in [{name}]: {', '.join(allowed)}", key=where)
     if cls is Vessel:
         values["overrides"] = overrides
     return cls(**values)
+
+
+def _law_params(where: str, table) -> dict:
+    """[controller.params]: name -> a number or a (nested) list of numbers; shapes are checked
+    against the law's defaults where the law is resolved (jaxusv.laws)."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: expected a table of the law's params by name, got {show(table)}", key=where)
+
+    def number_tree(at, v):
+        if isinstance(v, list):
+            return [number_tree(f"{at}[{i}]", x) for i, x in enumerate(v)]
+        return check_number(at, v, float, {})
+    return {k: number_tree(f"{where}.{k}", v) for k, v in table.items()}
 
 
 @dataclass(frozen=True)
@@ -211,6 +240,13 @@ class Config:
         from .model import stability
 
         sim, ctl, reg = self.simulation, self.controller, self.region
+        if ctl.law not in BUILTIN_LAWS and not is_law_spec(ctl.law):
+            raise ConfigError(f"controller.law: got {show(ctl.law)}; allowed: {', '.join(map(repr, BUILTIN_LAWS))}, "
+                              f'or "module:attribute" naming a jaxusv.Law', key="controller.law")
+        if ctl.params and ctl.law in BUILTIN_LAWS:
+            raise ConfigError(f"controller.params: the built-in law {ctl.law!r} takes its gains from the [controller] "
+                              f"keys ({', '.join(k for k in ('kp', 'eps', 'beta', 'gamma', 'omega', 'sigma', 'ks'))})",
+                              key="controller.params")
         for sec in self.extra.values():
             if hasattr(sec, "check"):
                 sec.check(self)
@@ -257,7 +293,7 @@ class Config:
                     f"controller.period: {ctl.period:g} s is unstable for the sampled loop "
                     f"(max beta_i/m_ii * period must be < 2); "
                     f"largest stable period = {stability.max_period(ctl.beta, m_ii):.6g} s", key="controller.period")
-        if self.integrator() == "adaptive":  # R15: tolerances the precision can meet
+        if self.integrator().name == "adaptive":  # R15: tolerances the precision can meet
             floor = 1e-6 if sim.precision == "float32" else 1e-14
             for name in ("rtol", "atol"):
                 if getattr(sim, name) < floor:
@@ -268,18 +304,21 @@ class Config:
                                       f'or simulation.integrator = "rk4"', key=f"simulation.{name}")
 
     # -- views ------------------------------------------------------------------
-    def integrator(self) -> str:
-        """The integrator a run uses, ``"adaptive"`` or ``"rk4"``: ``simulation.integrator``
-        with ``"auto"`` resolved (R15).  The continuous law without an actuator lag has the
+    def integrator(self) -> integrators.Integrator:
+        """The integrator a run uses, :class:`~jaxusv.sim.integrators.Adaptive` (with the
+        [simulation] tolerances) or :class:`~jaxusv.sim.integrators.RK4`: ``simulation.integrator``
+        with ``"auto"`` resolved (R15), here and nowhere else.  The continuous law without an actuator lag has the
         fast saturation-bounded mode, which only error control resolves at a bearable cost;
         the held law (sampled mode) and a lag filter it, and fixed steps of dt serve.  Sampled
         mode always steps RK4 at dt (R13), whatever ``simulation.integrator`` says."""
-        chosen = self.simulation.integrator
+        sim = self.simulation
         if self.controller.sampling != "continuous":
-            return "rk4"
-        if chosen != "auto":
-            return chosen
-        return "rk4" if any(T > 0 for T in self.actuator.time_constant) else "adaptive"
+            name = "rk4"
+        elif sim.integrator != "auto":
+            name = sim.integrator
+        else:
+            name = "rk4" if any(T > 0 for T in self.actuator.time_constant) else "adaptive"
+        return integrators.named(name, pair=sim.pair, rtol=sim.rtol, atol=sim.atol, max_substeps=sim.max_substeps)
 
     def to_dict(self) -> dict:
         """The fully resolved config (every key, defaults filled in), TOML layout."""
@@ -291,6 +330,9 @@ class Config:
                 v = getattr(sec, f.name)
                 if f.name == "overrides":
                     d.update(v)
+                elif f.name == "params":
+                    if v:
+                        d["params"] = copy.deepcopy(dict(v))
                 elif v is not None:
                     d[key_name(f)] = list(v) if isinstance(v, tuple) else v
             if name == "controller":

@@ -147,19 +147,21 @@ def test_config_keys_and_refusals():
     from jaxusv.sim.rollout import integration
 
     cfg = load_config(None, {"simulation.integrator": "adaptive", "simulation.rtol": 1e-8, "simulation.pair": "bosh3"})
-    assert integration(cfg) == {"integrator": "adaptive", "pair": "bosh3", "rtol": 1e-8, "atol": 1e-10,
-                                           "max_substeps": 100_000}
+    from jaxusv.sim.integrators import Adaptive
+
+    assert integration(cfg) == {"integrator": Adaptive(pair="bosh3", rtol=1e-8, atol=1e-10, max_substeps=100_000)}
     for changes, key in [({"simulation.rtol": 1e-16}, "simulation.rtol"),
                          ({"simulation.precision": "float32", "simulation.rtol": 1e-6, "simulation.atol": 1e-9}, "simulation.atol"),
                          ({"simulation.pair": "euler"}, "simulation.pair")]:
         with pytest.raises(ConfigError) as e:
             load_config(None, {"simulation.integrator": "adaptive", **changes})
         assert e.value.key == key and "\n" not in str(e.value)
-    # a sampled law is held over its period: the adaptive key leaves it on fixed-step RK4
+    # a sampled law is held over its period, which RK4 integrates: an adaptive integrator is refused there
     from jaxusv.sim.rollout import Settings
 
     assert Settings(integrator="adaptive").adaptive
-    assert not Settings(integrator="adaptive", sampling="sampled").adaptive
+    with pytest.raises(ValueError, match="sampled"):
+        Settings(integrator="adaptive", sampling="sampled")
 
 
 def test_auto_is_the_default_and_picks_the_integrator_by_mode():
@@ -174,9 +176,9 @@ def test_auto_is_the_default_and_picks_the_integrator_by_mode():
              ({"simulation.integrator": "adaptive", "controller.sampling": "sampled"}, "rk4")]  # R13: held law
     for changes, want in cases:
         cfg = load_config(None, changes)
-        assert cfg.integrator() == want, changes
+        assert cfg.integrator().name == want, changes
         s, _ = build(cfg, record=False)
-        assert s.integrator == want and s.adaptive == (want == "adaptive"), changes
+        assert s.integrator == cfg.integrator() and s.adaptive == (want == "adaptive"), changes
     with pytest.raises(ConfigError, match=r'simulation.rtol: .*"auto".*simulation.integrator = "rk4"'):
         load_config(None, {"simulation.precision": "float32"})  # auto -> adaptive, whose 1e-10 float32 cannot meet
     load_config(None, {"simulation.precision": "float32", "controller.sampling": "sampled"})  # RK4: fine

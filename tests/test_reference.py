@@ -117,7 +117,7 @@ def test_law_matches_reference_at_random_states(name):
     s, p = build(cfg)
     p = cast(p, "float64")
     S = ref._Setup(ref.merged(raw))
-    law = jax.jit(lambda t, eta, nu, th: control(s.law, s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains,
+    law = jax.jit(lambda t, eta, nu, th: control(s.law.name, s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains,
                                                    t, eta, nu, th))
     rng = np.random.default_rng(0)
     for _ in range(50):

@@ -1,10 +1,10 @@
 """The RC and NTTC control laws and the adaptation law (Eqs. 12-18, docs/MODEL.md §4-§5),
-and the boundary for a user's own law: :class:`LawContext`, :func:`user_law`, :func:`check_user`.
+written on tuples of components (the rollout's layout); :data:`jaxusv.laws.RC` and
+:data:`jaxusv.laws.NTTC` wrap :func:`law` as :class:`~jaxusv.model.law.Law` values.
 
-A user law is ``law_fn(ctx, t, eta, nu, theta_hat) -> (tau, theta_hat_dot)``, (3,) / (8,)
-arrays in and out, run wherever the built-in laws run (``Settings.law_fn``,
-``jaxusv.simulate(..., law_fn=...)``, ``jaxusv.montecarlo.run(..., law_fn=...)``).  Compiled
-programs are cached per function object: pass the same function to reuse them.
+:func:`check_user` checks the older form of a user law, ``law_fn(ctx, t, eta, nu, theta_hat)
+-> (tau, theta_hat_dot)`` with (3,) / (8,) arrays, which :func:`jaxusv.laws.from_law_fn`
+wraps as a :class:`~jaxusv.model.law.Law` whose params are the config's gains.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from . import region as rg
 from . import vec
 from .vec import Vec
+from .law import LawContext
 from .region import RegionParams
 from .trajectory import TrajectoryParams
 from .vessel import (VesselParams, body_to_earth, coriolis_times, damping_times, earth_to_body, mass,
@@ -112,49 +113,7 @@ def control(law_name: str, eta0_fn: Callable, vessel: VesselParams, traj: Trajec
     return LawOutput(*(vec.stack(x) for x in out))
 
 
-# --------------------------------------------------------------------------- a user's own law
-
-class LawContext(NamedTuple):
-    """What a user law ``law_fn(ctx, t, eta, nu, theta_hat)`` sees besides the state.
-
-    The run's numbers, vectors as (3,) / (8,) arrays (batched or differentiated like the
-    built-in laws' when the rollout is vmapped or differentiated).  ``eta0(t, eta)`` is the
-    region centre [x0, y0, psi0] (3,) of the run's trajectory (docs/MODEL.md §3; the LOS yaw
-    depends on ``eta``), with the trajectory parameters bound.
-    """
-
-    vessel: VesselParams        # 23 scalars (docs/MODEL.md §1)
-    trajectory: TrajectoryParams
-    region: RegionParams        # radius, yaw_bound, scaling (3,)
-    gains: Gains                # the config's [controller] gains (K_s resolved, R7)
-    eta0: Callable              # eta0(t, eta (3,)) -> (3,)
-
-
-def _arrays(tree):
-    """Every tuple-of-components leaf (the layout inside the scan) as one array."""
-    return jax.tree_util.tree_map(lambda x: vec.stack(x) if type(x) is tuple else x, tree,
-                                  is_leaf=lambda x: type(x) is tuple)
-
-
-def user_law(law_fn: Callable) -> Callable:
-    """A user's ``law_fn(ctx: LawContext, t, eta (3,), nu (3,), theta_hat (8,)) ->
-    (tau (3,), theta_hat_dot (8,))`` as a law with :func:`law`'s signature and output.
-
-    ``tau`` is the commanded input [N, N, N m] (the actuator lag, R14, and a sampled mode, R13,
-    act on it as on the built-in laws'; no saturation is added); ``theta_hat_dot`` the rate of
-    the 8 adaptive parameters the rollout integrates (zeros if the law adapts nothing).
-    ``delta_eta`` of the output is the region error of the state, as for the built-in laws; the
-    ``max_nu_re`` diagnostic (R15) stays that of the built-in reference velocity (Eq. 12)."""
-    def f(eta0_fn, vessel, traj, region, gains, t, eta, nu, theta_hat) -> LawOutput:
-        eta = vec.of(eta, 3)
-        dtype = jnp.result_type(eta[0])
-        eta0 = lambda t_, e_: vec.stack(vec.of(eta0_fn(traj, t_, vec.of(e_, 3)), 3))
-        ctx = LawContext(_arrays(vessel), _arrays(traj), _arrays(region), _arrays(gains), eta0)
-        tau, theta_hat_dot = law_fn(ctx, t, vec.stack(eta), vec.stack(vec.of(nu, 3)), vec.stack(vec.of(theta_hat, 8)))
-        tau, theta_hat_dot = jnp.asarray(tau, dtype), jnp.asarray(theta_hat_dot, dtype)
-        return LawOutput(vec.of(tau, 3), vec.of(theta_hat_dot, 8), rg.delta_eta(eta, eta0_fn(traj, t, eta)))
-    return f
-
+# --------------------------------------------------------------------------- a user's law_fn
 
 def _describe(x) -> str:
     leaves = jax.tree_util.tree_leaves(x)
@@ -172,7 +131,7 @@ def check_user(law_fn: Callable, eta0_fn: Callable, vessel, traj, region, gains,
 
     def call(vessel, traj, region, gains, t, eta, nu, theta_hat):
         eta0 = lambda t_, e_: vec.stack(vec.of(eta0_fn(traj, t_, vec.of(e_, 3)), 3))
-        return law_fn(LawContext(vessel, traj, region, gains, eta0), t, eta, nu, theta_hat)
+        return law_fn(LawContext(vessel, traj, region, eta0, gains.tau_max, gains), t, eta, nu, theta_hat)
 
     try:
         out = jax.eval_shape(call, *args, t, e3, e3, e8)
@@ -191,12 +150,3 @@ def check_user(law_fn: Callable, eta0_fn: Callable, vessel, traj, region, gains,
         if not jnp.issubdtype(x.dtype, jnp.floating):
             raise TypeError(f"law_fn: {what} must be floating-point, got {x.dtype} "
                             f"(write 0.0, not 0, or cast with jnp.asarray(..., float))")
-
-
-def resolve(law_name: str, law_fn: Callable | None = None) -> Callable:
-    """The law with :func:`law`'s signature less its name: a built-in one, or the user's ``law_fn``."""
-    if law_fn is not None:
-        return user_law(law_fn)
-    if law_name not in LAWS:
-        raise ValueError(f"unknown law {law_name!r}; allowed: {LAWS}")
-    return lambda *args: law(law_name, *args)

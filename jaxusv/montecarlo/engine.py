@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model import vessel as vs
-from ..model.control import Gains
 from ..sim.batch import batch_axes, batched_rollout, keys_for, stack
 from ..sim import results
 from ..sim.rollout import Params, Settings
@@ -28,7 +27,7 @@ class Tables(NamedTuple):
     """Everything per-trajectory inputs are gathered from (replicated on every device)."""
 
     nominal: Params
-    gains: Gains                # (G, ...) batched gain sets
+    gains: object               # (G, ...) batched gain sets: the law's params (Params.gains)
     spreads: jnp.ndarray        # (L, 23)
     initial_spread: jnp.ndarray  # (3,)
 

@@ -12,15 +12,17 @@ from typing import Callable, Mapping, NamedTuple, Optional
 
 import numpy as np
 
-from ..config import Config, ConfigError, Controller, parse_section
+from ..config import BUILTIN_LAWS, Config, ConfigError, Controller, parse_section
+from ..model import law as lw
 from ..model import stability
 from ..model import vessel as vs
-from ..model.control import Gains
+from ..model.law import Law
 from ..sim.rollout import Params, Settings, carry_bytes
 from ..sim.scenario import gains as scenario_gains
 from ..sim.scenario import params as scenario_params
+from ..sim.scenario import resolve_law
 from ..sim.scenario import settings as scenario_settings
-from .section import MonteCarlo
+from .section import GAIN_KEYS, MonteCarlo
 
 #: Normal draws are bounded at this many standard deviations for the stability check.
 NORMAL_CHECK_SIGMAS = 4.0
@@ -39,8 +41,8 @@ class GainSet:
     source: str         # "controller" | "montecarlo.gains[i]" | "montecarlo.grid[j]"
     overrides: dict     # the keys this set gives
     law: Optional[str]  # None: runs under every law of the plan
-    controller: dict    # its resolved [controller] values (ks resolved)
-    gains: Gains        # NumPy leaves
+    controller: dict    # its resolved [controller] values (ks resolved); a user law's: {"law", "params"}
+    gains: object       # the law's params (NumPy leaves): a model.control.Gains for RC / NTTC
 
     @property
     def label(self) -> str:
@@ -90,6 +92,7 @@ class Plan:
     chunk_size: int      # rounded up to a multiple of lane
     n_record: int
     fingerprint: str
+    user_law: Optional[Law] = None  # the user law (a jaxusv.Law or a law_fn) the plan runs, if any
 
     @property
     def n(self) -> int:
@@ -141,8 +144,8 @@ def with_gains(base: Config, overrides: Mapping, where: Mapping) -> Config:
     return cfg
 
 
-def gain_sets(mc: MonteCarlo, base: Config) -> list:
-    """Every gain set, validated as a full config would be (ConfigError names the montecarlo key)."""
+def _entries(mc: MonteCarlo) -> list:
+    """(source, {key: value}, {key: where the user wrote it}) of every gain set."""
     entries = []
     for i, table in enumerate(mc.gains):
         entries.append((f"montecarlo.gains[{i}]", dict(table), {k: f"montecarlo.gains[{i}].{k}" for k in table}))
@@ -151,13 +154,46 @@ def gain_sets(mc: MonteCarlo, base: Config) -> list:
         for j, combo in enumerate(itertools.product(*(range(len(mc.grid[k])) for k in keys))):
             d = {k: mc.grid[k][c] for k, c in zip(keys, combo)}
             entries.append((f"montecarlo.grid[{j}]", d, {k: f"montecarlo.grid.{k}[{c}]" for k, c in zip(keys, combo)}))
-    if not entries:
-        entries.append(("controller", {}, {}))
+    return entries or [("controller", {}, {})]
+
+
+def gain_sets(mc: MonteCarlo, base: Config) -> list:
+    """Every gain set of a built-in law (or a law_fn), validated as a full config would be
+    (ConfigError names the montecarlo key)."""
     out = []
-    for index, (source, d, where) in enumerate(entries):
+    for index, (source, d, where) in enumerate(_entries(mc)):
+        for k in d:
+            if k not in GAIN_KEYS:
+                raise ConfigError(f"{where[k].partition('[')[0] if source.startswith('montecarlo.grid') else where[k]}: "
+                                  f"not a gain-set key of law {base.controller.law!r}; allowed: {', '.join(GAIN_KEYS)} "
+                                  "(a jaxusv.Law's params are keys when it runs: controller.law = \"module:attribute\" "
+                                  "or law=)", key=where[k])
         cfg_g = with_gains(base, d, where)
         ctl = cfg_g.to_dict()["controller"]
         out.append(GainSet(index, source, d, d.get("law"), ctl, scenario_gains(cfg_g)))
+    return out
+
+
+def user_gain_sets(mc: MonteCarlo, law: Law) -> list:
+    """Every gain set of a user law: its keys are the law's param names, each value checked
+    against the default's shape (ConfigError names the montecarlo key)."""
+    out = []
+    for index, (source, d, where) in enumerate(_entries(mc)):
+        values = {}
+        for k, v in d.items():
+            if k == "law":
+                at = "montecarlo.grid.law" if source.startswith("montecarlo.grid") else where[k]
+                raise ConfigError(f"{at}: a gain set cannot name a law when the user law {law.name!r} runs", key=at)
+            try:
+                values[k] = lw.checked_param(law, k, v)
+            except lw.LawError as e:
+                at = where[k].partition("[")[0] if k not in law.param_names and source.startswith("montecarlo.grid") \
+                    else where[k]
+                raise ConfigError(f"{at}: {e}", key=at) from None
+        params = law.with_params(values).params
+        shown = {k: np.asarray(v).tolist() for k, v in (params.items() if isinstance(params, dict)
+                                                        else params._asdict().items())}
+        out.append(GainSet(index, source, d, None, {"law": law.name, "params": shown}, params))
     return out
 
 
@@ -187,46 +223,53 @@ def _check_stability(mc: MonteCarlo, base: Config, sets: list, spreads: np.ndarr
                     f"with gain set {gs.index}; largest stable period = {max_period:.6g} s", key=where)
 
 
-def fingerprint(cfg: Config, chunk_size: int, law_fn: Optional[Callable] = None) -> str:
-    """The identity of a run's results; a user law (not a config key) enters by its qualified name,
-    so resuming a user-law run without it, or with another, is refused."""
+def fingerprint(cfg: Config, chunk_size: int, law: Optional[Law] = None) -> str:
+    """The identity of a run's results; a user law enters by :func:`jaxusv.model.law.fingerprint`
+    (name, origin, code, params, state), so resuming it without the law, or with another, is refused."""
     from .. import __version__
 
     run = {"config": cfg.to_dict(), "chunk_size": chunk_size, "version": __version__}
-    if law_fn is not None:
-        run["law_fn"] = f"{getattr(law_fn, '__module__', '')}.{getattr(law_fn, '__qualname__', repr(law_fn))}"
+    if law is not None:
+        run["law"] = lw.fingerprint(law)
     blob = json.dumps(run, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _user_laws(mc: MonteCarlo, sets: list) -> list:
-    """The one law of a run with a user ``law_fn``: "user"; config keys naming laws are refused."""
+def _user_laws(mc: MonteCarlo, sets: list, law: Law, given: str) -> list:
+    """The one law of a run with a user law: its name; config keys naming laws are refused."""
     if mc.laws is not None:
-        raise ConfigError(f"montecarlo.laws: {list(mc.laws)} cannot be run with a law_fn (the user law replaces "
-                          "controller.law); leave montecarlo.laws out", key="montecarlo.laws")
+        raise ConfigError(f"montecarlo.laws: {list(mc.laws)} cannot be run with {given} (the user law {law.name!r} "
+                          "replaces controller.law); leave montecarlo.laws out", key="montecarlo.laws")
     named = next((gs for gs in sets if gs.law is not None), None)
     if named is not None:
         where = "montecarlo.grid.law" if named.source.startswith("montecarlo.grid") else f"{named.source}.law"
-        raise ConfigError(f"{where}: a gain set cannot name a law when a law_fn is given", key=where)
-    return ["user"]
+        raise ConfigError(f"{where}: a gain set cannot name a law when {given} is given", key=where)
+    return [law.name]
 
 
-def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None, law_fn: Optional[Callable] = None) -> Plan:
-    """Validate and lay out a Monte Carlo run (no computation); ``law_fn``: a user law
-    (:func:`jaxusv.model.control.user_law`) run in place of ``controller.law``, under the name "user"."""
+def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None, law_fn: Optional[Callable] = None,
+              law: Optional[Law] = None) -> Plan:
+    """Validate and lay out a Monte Carlo run (no computation).  ``law``: a :class:`jaxusv.Law` run
+    in place of ``controller.law`` (its params are the gain-set keys); ``law_fn``: the older form of
+    a user law, run under the name "user" (gain-set keys: the config's gains)."""
     mc = mc if mc is not None else cfg.extra.get("montecarlo", MonteCarlo())
     base = _base_config(cfg)
+    user = None
+    if law is not None or law_fn is not None or base.controller.law not in BUILTIN_LAWS:
+        user = resolve_law(base, law, law_fn)
     n_sets = len(mc.gains) + (math.prod(len(v) for v in mc.grid.values()) if mc.grid else 0)
     if n_sets > MAX_GAIN_SETS:
         where = "montecarlo.grid" if mc.grid else "montecarlo.gains"
         raise ConfigError(f"{where}: {n_sets} gain sets; at most {MAX_GAIN_SETS} (each is validated and "
                           "replicated on every device): split the sweep into several runs", key=where)
-    sets = gain_sets(mc, base)
+    by_params = user is not None and law_fn is None  # a Law's gain sets name its params
+    sets = user_gain_sets(mc, user) if by_params else gain_sets(mc, base)
     spreads = mc.level_spreads()
-    _check_stability(mc, base, sets, spreads)
+    if not by_params:  # the R12 / R13 bounds are the built-in laws' (beta)
+        _check_stability(mc, base, sets, spreads)
 
-    if law_fn is not None:
-        laws = _user_laws(mc, sets)
+    if user is not None:
+        laws = _user_laws(mc, sets, user, "law_fn" if law_fn is not None else f"the law {user.name!r}")
     else:
         laws = list(mc.laws) if mc.laws is not None else [base.controller.law]
     for gs in sets:
@@ -251,8 +294,8 @@ def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None, law_fn: Optional[Cal
         if n > MAX_TRAJECTORIES:
             raise ConfigError(f"montecarlo: {n} trajectories for law {law!r}; at most {MAX_TRAJECTORIES}",
                               key="montecarlo")
-        if law_fn is not None:
-            s = scenario_settings(base, law_fn=law_fn, record=False)
+        if user is not None:
+            s = scenario_settings(base, law=user, record=False)
         else:
             s = scenario_settings(dataclasses.replace(base, controller=dataclasses.replace(base.controller, law=law)),
                                   record=False)
@@ -268,6 +311,6 @@ def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None, law_fn: Optional[Cal
         raise ConfigError(f"montecarlo.record: {mc.record} exceeds the {n_min} trajectories of a law",
                           key="montecarlo.record")
     seed = mc.seed if mc.seed is not None else base.simulation.seed
-    return Plan(cfg, mc, seed, spreads, plans, scenario_params(base), chunk, mc.record,
-                fingerprint(cfg, chunk, law_fn))
+    nominal = scenario_params(base, user if user is not None else plans[0].settings.law)
+    return Plan(cfg, mc, seed, spreads, plans, nominal, chunk, mc.record, fingerprint(cfg, chunk, user), user)
 

@@ -49,7 +49,9 @@ def summarise(plan: Plan, metrics: dict, timing: dict) -> dict:
         "kind": "montecarlo",
         "mode": {"sampling": ctl.sampling, "dt": s0.dt, "t_final": s0.t_final,
                  "period": ctl.period if ctl.sampling == "sampled" else None,
-                 "precision": s0.dtype, "waves": s0.waves, "laws": [lp.law for lp in plan.laws]},
+                 "precision": s0.dtype, "waves": s0.waves, "laws": [lp.law for lp in plan.laws],
+                 "law_origins": {lp.law: lp.settings.law.origin for lp in plan.laws},
+                 **s0.integrator.describe()},
         "seed": plan.seed,
         "keys": {"waves": "fold_in(key(seed), seed_index): shared across gain sets, levels, perturbations and laws",
                  "perturbations": "fold_in(fold_in(key(seed), 2**31 - 1), perturbation_index)"

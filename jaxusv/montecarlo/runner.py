@@ -1,6 +1,7 @@
 """``run``: prepare the directory, compute this process's share of the jobs, merge on process 0."""
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -8,6 +9,7 @@ from typing import Callable, Optional
 from .. import config as config_mod
 from .. import io
 from ..config import Config, ConfigError
+from ..model import law as lw
 from . import distributed
 from ..sim.convergence import format_status, status
 from .engine import compute
@@ -16,14 +18,16 @@ from .result import MonteCarloResult
 from .store import check_manifest, config_from_manifest, merge, missing, prepare
 
 
-def run(config, out, *, law_fn: Optional[Callable] = None, resume: bool = False, force: bool = False,
+def run(config, out, *, law=None, law_fn: Optional[Callable] = None, resume: bool = False, force: bool = False,
         quiet: bool = True, process_index: int = 0, process_count: int = 1, devices=None,
         timeout_s: float = 7 * 24 * 3600) -> Optional["MonteCarloResult"]:
     """Run (or resume) a Monte Carlo into directory ``out``; returns the merged result on process 0.
 
     ``config``: a Config, a TOML path, a dict, or None to resume from ``out``'s manifest.
-    ``law_fn``: a user control law in place of ``controller.law`` (run and reported as law
-    ``"user"``; see :func:`jaxusv.model.control.user_law`); give it again to resume such a run.
+    ``law``: a :class:`jaxusv.Law` in place of ``controller.law`` (its params are the gain-set keys
+    of ``[montecarlo] gains`` / ``[montecarlo.grid]``); ``law_fn``: the older form of a user law (run
+    and reported as law ``"user"``).  Give the same law again to resume such a run: its name,
+    code, params and state are recorded (``law.json``) and a resume with another is refused.
     With several processes, process 0 merges once the others' chunk files are all in ``out``
     (or ``timeout_s`` passed: the merge then names what is missing).  ``summary.json`` carries
     each law's convergence status (R15, :func:`jaxusv.sim.convergence.status`), printed
@@ -36,9 +40,13 @@ def run(config, out, *, law_fn: Optional[Callable] = None, resume: bool = False,
         cfg = config_from_manifest(out)
     else:
         cfg = config if isinstance(config, Config) else config_mod.load_config(config)
-    plan = make_plan(cfg, law_fn=law_fn)
+    plan = make_plan(cfg, law_fn=law_fn, law=law)
     if process_index == 0:
+        if resume:
+            check_law(out, plan)
         prepare(out, plan, resume=resume, force=force)
+        if not resume:
+            io.write_json(out / LAW_FILE, {"law": plan_law(plan)})
     distributed.barrier("jaxusv-montecarlo-prepared")
     if process_index != 0:
         check_manifest(out, plan)  # the one process 0 wrote
@@ -58,6 +66,37 @@ def run(config, out, *, law_fn: Optional[Callable] = None, resume: bool = False,
         for law, st in res.summary["convergence"].items():
             print(f"{law}: {format_status(st)}")
     return res
+
+
+#: The identity of a run's user law, beside the manifest (null for the built-in laws).
+LAW_FILE = "law.json"
+
+
+def plan_law(plan) -> Optional[dict]:
+    return lw.fingerprint(plan.user_law) if plan.user_law is not None else None
+
+
+def check_law(out: Path, plan) -> None:
+    """Refuse to resume ``out`` with another law than it was run with, in one line naming the law."""
+    path = out / LAW_FILE
+    if not path.exists():
+        return  # no run there, or one written before laws were recorded: the fingerprint decides
+    try:
+        recorded = json.loads(path.read_text())["law"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise io.OutputError(f"{path}: unreadable ({e})") from None
+    now = plan_law(plan)
+    if recorded == now:
+        return
+    if now is None:
+        raise io.OutputError(f"--resume {out}: the run was made with the user law {recorded['name']!r} "
+                             f"({recorded['origin']}); resume it with that law (law=, or controller.law)")
+    if recorded is None:
+        raise io.OutputError(f"--resume {out}: the run was made with the config's built-in laws, not the law "
+                             f"{now['name']!r} given now")
+    parts = [k for k in ("name", "origin", "code", "params", "state") if recorded.get(k) != now.get(k)]
+    raise io.OutputError(f"--resume {out}: the law {now['name']!r} ({now['origin']}) differs from the law "
+                         f"{recorded['name']!r} the run was made with: its {', '.join(parts)}")
 
 
 #: How often process 0 looks for the other processes' chunk files.

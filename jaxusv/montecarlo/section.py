@@ -9,14 +9,17 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from .. import config as config_mod
-from ..config import Config, ConfigError, Controller, check_number
+from ..config import BUILTIN_LAWS, Config, ConfigError, Controller, check_number
 from ..model import vessel as vs
 from ..model.control import Gains
 
-#: [controller] keys a gain set may vary: the law (it groups the sets by law) and every gain.
+#: [controller] keys a gain set of a built-in law may vary: the law (it groups the sets by law) and every
+#: gain; a gain set of a user law (a jaxusv.Law) takes the law's param names instead (checked in plan.py).
 GAIN_KEYS = ("law",) + Gains._fields
-#: Control laws, as the config's controller.law allows them.
-LAWS = next(f for f in dataclasses.fields(Controller) if f.name == "law").metadata["choices"]
+#: [controller] keys that change the compiled kernel: never gain-set keys.
+KERNEL_KEYS = tuple(f.name for f in dataclasses.fields(Controller) if f.name not in GAIN_KEYS)
+#: The built-in control laws montecarlo.laws may list.
+LAWS = BUILTIN_LAWS
 #: fold_in data of the perturbation stream (wave keys use the seed indices below it).
 PERTURBATION_STREAM = 2**31 - 1
 
@@ -62,10 +65,13 @@ def _gain_table(where, table):
 
 
 def _gain_key(where, key):
-    if key not in GAIN_KEYS:
+    """Refuse the [controller] keys no gain set may vary; a law's own param names are checked
+    against the law in plan.py."""
+    if key in KERNEL_KEYS:
         why = (" (sampling and period change the compiled kernel: run them as separate Monte Carlos)"
                if key in ("sampling", "period") else "")
-        raise ConfigError(f"{where}: not a gain-set key{why}; allowed: {', '.join(GAIN_KEYS)}", key=where)
+        raise ConfigError(f"{where}: not a gain-set key{why}; allowed: {', '.join(GAIN_KEYS)}, "
+                          "or the params of a user law", key=where)
 
 
 @dataclass(frozen=True)
@@ -158,9 +164,16 @@ class MonteCarlo:
                                   key=where)
         return cls(**v)
 
+    def user_keys(self) -> set:
+        """Gain-set keys that are not built-in gains: a user law's param names."""
+        keys = {k for table in self.gains for k in table} | set(self.grid)
+        return keys - set(GAIN_KEYS)
+
     def check(self, cfg: Config) -> None:
         from .plan import make_plan
 
+        if cfg.controller.law in BUILTIN_LAWS and self.user_keys():
+            return  # a user law's params: checked by make_plan against the law it runs with (law=)
         make_plan(cfg, self)
 
     def to_dict(self) -> dict:

@@ -49,17 +49,17 @@ def status(s: Settings, metrics: Mapping, estimated_error: Optional[float] = Non
     * sampled mode: ``not checked`` (RK4 of the held law; R13 measured it converged).
     """
     m = metrics._asdict() if hasattr(metrics, "_asdict") else metrics
-    out = {"integrator": "adaptive" if s.adaptive else "rk4", "dt": s.dt, "estimated_error": estimated_error}
+    out = {"integrator": s.integrator.name, "dt": s.dt, "estimated_error": estimated_error}
     if s.adaptive:
         capped = int(np.sum(m["intervals_capped"]))
-        out.update(pair=s.pair, rtol=s.rtol, atol=s.atol,
+        out.update(pair=s.integrator.pair, rtol=s.integrator.rtol, atol=s.integrator.atol,
                    steps_accepted=int(np.sum(m["steps_accepted"])), steps_rejected=int(np.sum(m["steps_rejected"])),
                    intervals_capped=capped)
         if capped:
             out.update(status=NOT_CONVERGED, reason=f"{capped} hold interval(s) stopped at simulation.max_substeps "
-                                                   f"= {s.max_substeps} before reaching the hold point")
+                                                   f"= {s.integrator.max_substeps} before reaching the hold point")
         else:
-            out.update(status=CONVERGED, reason=f"error-controlled {s.pair}, rtol = {s.rtol:g}, atol = {s.atol:g}")
+            out.update(status=CONVERGED, reason=f"error-controlled {s.integrator.pair}, rtol = {s.integrator.rtol:g}, atol = {s.integrator.atol:g}")
     elif s.sampling == "continuous":
         nu_re = float(np.nanmax(m["max_nu_re"]))
         ratio = stability.fast_mode_ratio(s.dt, nu_re)
@@ -88,7 +88,7 @@ MC_QUANTITIES = ("rms_tau", "tau_total_variation", "in_region_fraction", "bounda
 
 
 def _row(s: Settings, cfg: Config, label: str, seeds: int = 1) -> dict:
-    base = {"label": label, "dt": s.dt, "integrator": "adaptive" if s.adaptive else "rk4"}
+    base = {"label": label, "dt": s.dt, "integrator": s.integrator.name}
     if seeds == 1:
         out = run_one(s, params(cfg), trajectory_key(cfg.simulation.seed, 0))
         m = {k: np.asarray(getattr(out.metrics, k)) for k in QUANTITIES}
@@ -151,11 +151,11 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
             print(f"  dt = {dt:.6g} s done", flush=True)
     ref = None
     if adaptive is None:
-        adaptive = cfg.integrator() == "adaptive"
+        adaptive = cfg.integrator().name == "adaptive"
     if adaptive and cfg.controller.sampling == "continuous":
         c = cfg.updated({"simulation.integrator": "adaptive"})
         s = dataclasses.replace(settings(c, record=False), **integration(c))
-        ref = _row(s, c, f"adaptive {s.pair} rtol={s.rtol:g} atol={s.atol:g}", seeds)
+        ref = _row(s, c, f"adaptive {s.integrator.pair} rtol={s.integrator.rtol:g} atol={s.integrator.atol:g}", seeds)
         if seeds == 1:  # (over seeds, the paired changes below compare with it)
             for row in rows:
                 row["rel_to_adaptive"] = {k: np.abs(row[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-300)

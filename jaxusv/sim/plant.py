@@ -19,9 +19,9 @@ start of each step (a controller sampled every ``dt``).  Everything is pure: ``j
     final, (states, taus) = plant.run(preset("paper"), s0, hold_heading, None, 0.01, 1000)
 
 To run your law inside the full closed loop instead -- region metrics, waves, actuator lag,
-sampled or adaptive integration, batches, Monte Carlo, gradients -- pass it as ``law_fn``
-(:func:`jaxusv.model.control.user_law`) to ``jaxusv.simulate``, ``scenario.build`` or
-``jaxusv.montecarlo.run``.
+sampled or adaptive integration, batches, Monte Carlo, gradients -- write it as a
+:class:`jaxusv.Law` and pass it as ``law=`` to ``jaxusv.simulate``, ``scenario.build`` or
+``jaxusv.montecarlo.run`` (docs/usage/your_controller.md).
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from ..model import vec
+from .integrators import RK4
 from ..model.vessel import VesselParams, eta_dot, nu_dot
 
 
@@ -48,14 +49,7 @@ def derivative(vessel: VesselParams, state: PlantState, tau) -> PlantState:
 def step(vessel: VesselParams, state: PlantState, tau, dt, tau_wave: Optional[jnp.ndarray] = None) -> PlantState:
     """One RK4 step of length ``dt`` (s) with ``tau`` (+ ``tau_wave``, body frame) held over it."""
     tau = jnp.asarray(tau) if tau_wave is None else jnp.asarray(tau) + tau_wave
-    f = lambda x: derivative(vessel, x, tau)
-    add = lambda x, k, c: jax.tree_util.tree_map(lambda a, b: a + c * b, x, k)
-    k1 = f(state)
-    k2 = f(add(state, k1, 0.5 * dt))
-    k3 = f(add(state, k2, 0.5 * dt))
-    k4 = f(add(state, k3, dt))
-    return jax.tree_util.tree_map(lambda x, a, b, c, d: x + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d),
-                                  state, k1, k2, k3, k4)
+    return RK4.step(lambda t, x: (derivative(vessel, x, tau), None), 0.0, state, dt)[0]
 
 
 def run(vessel: VesselParams, state: PlantState, law: Callable, carry, dt: float, n_steps: int):

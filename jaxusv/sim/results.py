@@ -5,7 +5,9 @@ recorded series (one table, used by single runs and Monte Carlo alike), the load
 Component dimensions: ``pose`` = (x, y, psi) for position vectors (eta, delta_eta),
 ``dof`` = (u, v, r) for velocity and input vectors (nu, tau: surge, sway, yaw),
 ``theta`` = the 8 parameters of docs/MODEL.md §5 for theta_hat.  Units are SI; a vector
-with mixed units says them per component, e.g. "m (x, y), rad (psi)".
+with mixed units says them per component, e.g. "m (x, y), rad (psi)".  ``theta_hat`` is the
+recorded state of the law, whatever the law: RC / NTTC's 8 estimates on ``theta``, a user
+law's state flattened (its leaves in pytree order, each row-major) on ``state``.
 """
 from __future__ import annotations
 
@@ -57,8 +59,13 @@ FIELDS = {
     "nu": Field("dof", _VELOCITY, "body-fixed velocity nu"),
     "tau": Field("dof", _INPUT, "applied input tau (after saturation and lag)"),
     "delta_eta": Field("pose", _POSE, "tracking error eta - eta0 (yaw wrapped)"),
-    "theta_hat": Field("theta", "SI (per parameter, docs/MODEL.md §5)", "adaptive parameter estimate theta_hat"),
+    "theta_hat": Field("theta", "SI (per parameter, docs/MODEL.md §5)",
+                       "the law's state: adaptive parameter estimate theta_hat (RC / NTTC)"),
 }
+#: The dimension of a user law's flattened state (recorded as theta_hat).
+STATE_DIM = "state"
+#: Law origins whose state is theta_hat on the labelled ``theta`` dimension.
+THETA_ORIGINS = ("", "builtin", "law_fn")
 
 
 def field(name: str) -> Field:
@@ -68,11 +75,15 @@ def field(name: str) -> Field:
         raise KeyError(f"{name!r} has no entry in jaxusv.sim.results.FIELDS (units and labels)") from None
 
 
-def variable(name: str, lead: tuple, values):
-    """(dims, values, attrs) of ``name`` with leading dimensions ``lead``."""
+def variable(name: str, lead: tuple, values, user_state: bool = False):
+    """(dims, values, attrs) of ``name`` with leading dimensions ``lead``; ``user_state``: the
+    run's law is a user law, whose state ``theta_hat`` lies on :data:`STATE_DIM`."""
     f = field(name)
-    dims = lead + ((f.dim,) if f.dim else ())
-    return dims, np.asarray(values), {"units": f.units, "long_name": f.long_name}
+    dim, units, long_name = f.dim, f.units, f.long_name
+    if name == "theta_hat" and (user_state or np.shape(values)[-1] != len(COMPONENTS["theta"])):
+        dim, units, long_name = STATE_DIM, "the law's own", "the law's state, flattened (pytree order, row-major)"
+    dims = lead + ((dim,) if dim else ())
+    return dims, np.asarray(values), {"units": units, "long_name": long_name}
 
 
 def component_coords(dims) -> dict:
@@ -80,7 +91,7 @@ def component_coords(dims) -> dict:
     return {d: (d, list(COMPONENTS[d])) for d in dims if d in COMPONENTS}
 
 
-def add_records(data: dict, record: dict, lead: tuple) -> Optional[np.ndarray]:
+def add_records(data: dict, record: dict, lead: tuple, user_state: bool = False) -> Optional[np.ndarray]:
     """Put the recorded series (leading axes ``lead`` + sample) into ``data`` on a ``time``
     dimension; returns the time grid (None without records)."""
     if not record:
@@ -91,7 +102,7 @@ def add_records(data: dict, record: dict, lead: tuple) -> Optional[np.ndarray]:
         raise ValueError("recorded trajectories have different time grids")
     for name, values in record.items():
         if name != "t":
-            data[name] = variable(name, lead + ("time",), values)
+            data[name] = variable(name, lead + ("time",), values, user_state)
     return grid[0]
 
 
@@ -170,8 +181,10 @@ def load(path):
     if (path / TRAJECTORIES).exists():
         with np.load(path / TRAJECTORIES) as z:
             record = {k: z[k] for k in RECORD_FIELDS if k in z.files}
+    mode = summary.get("mode", {})
     return Result(load_config(summary["config"]), metrics, record, [r["seed"] for r in rows],
-                  summary.get("wall_time_s", float("nan")), summary.get("compile_time_s", float("nan")))
+                  summary.get("wall_time_s", float("nan")), summary.get("compile_time_s", float("nan")),
+                  mode.get("law", ""), mode.get("law_origin", ""))
 
 
 def _nulls_to_nan(v, nan):
@@ -192,13 +205,15 @@ def to_xarray(result):
 
     i = _single(result)
     data = {k: variable(k, (), v[i]) for k, v in result.metrics.items()}
-    t = add_records(data, {k: v[i] for k, v in result.record.items()}, ())
+    t = add_records(data, {k: v[i] for k, v in result.record.items()}, (),
+                    getattr(result, "law_origin", "") not in THETA_ORIGINS)
     dims = {d for v in data.values() for d in v[0]}
     coords = component_coords(dims)
     if t is not None:
         coords["time"] = time_coord(t)
     cfg = result.config
-    attrs = {"kind": "simulate", "law": result.law or cfg.controller.law, "sampling": cfg.controller.sampling,
+    attrs = {"kind": "simulate", "law": result.law or cfg.controller.law,
+             "law_origin": getattr(result, "law_origin", "") or "builtin", "sampling": cfg.controller.sampling,
              "dt": cfg.simulation.dt, "t_final": cfg.simulation.t_final, "precision": cfg.simulation.precision,
              "waves": int(cfg.waves.enabled), "seed": result.seeds[i]}
     if cfg.controller.sampling == "sampled":

@@ -15,29 +15,37 @@ k = 0, record_every, 2 record_every, ..., up to N.  The scan runs in blocks of
 ``integrator="adaptive"`` step k is the hold interval [t_k, t_k+1) of the wave force,
 integrated in substeps, and the metrics are integrals over the substeps.
 
-The law is RC, NTTC or the user's ``Settings.law_fn`` (:func:`jaxusv.model.control.user_law`:
-``law_fn(ctx, t, eta, nu, theta_hat) -> (tau, theta_hat_dot)``), evaluated where the built-in
-ones are, in every mode.
+The law is ``Settings.law``, a :class:`~jaxusv.model.law.Law` (RC, NTTC or a user's):
+its params are ``Params.gains``, its state ``z`` is integrated with the plant (``Plant.theta_hat``,
+the name of the law's state throughout: the 8 adaptive estimates of RC / NTTC) in every mode --
+RK4, adaptive, sampled (held with the law's output) and with the actuator lag.
+The integrator is ``Settings.integrator``, an :class:`~jaxusv.sim.integrators.RK4` or
+:class:`~jaxusv.sim.integrators.Adaptive` object.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
 import math
-from typing import Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import adaptive
 from . import metrics as mt
+from .integrators import RK4, Adaptive, Integrator
+from .integrators import named as named_integrator
+from .. import laws as builtin_laws
 from ..model import region as rg
 from ..model import rng
 from ..model import trajectory as tj
 from ..model import vec
 from ..model import waves as wv
-from ..model.control import Gains, reference_velocity
-from ..model.control import resolve as resolve_law
+from ..model import law as lw
+from ..model.control import reference_velocity
+from ..model.law import ControllerParams, Law
 from ..model.region import RegionParams
 from ..model.trajectory import TrajectoryParams
 from ..model.vessel import VesselParams, coriolis_times, damping_times, eta_dot, solve_mass
@@ -47,8 +55,7 @@ from ..model.vessel import VesselParams, coriolis_times, damping_times, eta_dot,
 class Settings:
     """Static settings: anything that changes shapes, branches or step counts."""
 
-    law: str = "nttc"                # "nttc" | "rc" | "user" (exactly when law_fn is given)
-    law_fn: Optional[Callable] = None  # user law_fn(ctx, t, eta, nu, theta_hat) (model.control.user_law)
+    law: Law = builtin_laws.NTTC     # the control law (a name "nttc" / "rc" is taken as the built-in one)
     trajectory: str = "paper"        # "paper" | "line"
     curve_yaw: str = "tangent"       # "tangent" | "printed" (R4)
     trajectory_fn: Optional[Callable] = None  # user eta0(params, t, eta); overrides ``trajectory``
@@ -64,11 +71,7 @@ class Settings:
     dtype: str = "float64"
     divergence_bound: float = 100.0  # |nu_i| above this (m/s, rad/s) counts as diverged
     record: bool = True              # keep the decimated time series
-    integrator: str = "rk4"          # "rk4" | "adaptive" (continuous mode, R15)
-    pair: str = "dopri5"             # embedded pair of the adaptive integrator (adaptive.PAIRS)
-    rtol: float = 1e-10              # adaptive: relative / absolute tolerance of the error norm
-    atol: float = 1e-10
-    max_substeps: int = 100_000      # adaptive: attempts per interval (the scan length when differentiated)
+    integrator: Integrator = RK4()   # RK4() | Adaptive(pair, rtol, atol, max_substeps) (continuous mode, R15)
     lane_axis: Optional[str] = None  # adaptive, benchmarks: vmap axis name; counts the lockstep attempts
 
     @property
@@ -86,38 +89,39 @@ class Settings:
 
     @property
     def adaptive(self) -> bool:
-        """Error-controlled steps: continuous mode only; a sampled law is held over its period,
-        which fixed-step RK4 integrates to convergence (R13)."""
-        return self.integrator == "adaptive" and self.sampling == "continuous"
-
-    def controller(self) -> adaptive.Controller:
-        return adaptive.Controller(rtol=self.rtol, atol=self.atol, max_substeps=self.max_substeps)
+        """Error-controlled steps (``integrator`` is an :class:`Adaptive`)."""
+        return isinstance(self.integrator, Adaptive)
 
     def __post_init__(self):
-        if (self.law == "user") != (self.law_fn is not None):
-            raise ValueError(f'law = "user" goes with a law_fn and only with one (law = {self.law!r}, '
-                             f"law_fn = {self.law_fn!r})")
+        if isinstance(self.law, str):  # a name, as a config writes it
+            if self.law not in builtin_laws.BUILTIN:
+                raise ValueError(f"law: {self.law!r} is not a built-in law ({', '.join(builtin_laws.BUILTIN)}); "
+                                 "pass a jaxusv.Law")
+            object.__setattr__(self, "law", builtin_laws.BUILTIN[self.law])
+        if not isinstance(self.law, Law):
+            raise TypeError(f"law: expected a jaxusv.Law, got {type(self.law).__name__}")
+        if isinstance(self.integrator, str):
+            object.__setattr__(self, "integrator", named_integrator(self.integrator))
+        if not isinstance(self.integrator, (RK4, Adaptive)):
+            raise TypeError(f"integrator: expected RK4() or Adaptive(...), got {self.integrator!r}")
+        if self.adaptive and self.sampling != "continuous":
+            raise ValueError("integrator: a sampled law is held over its period, which RK4 integrates (R13); "
+                             "use RK4() in sampled mode")
 
     def eta0_fn(self):
         return tj.resolve(self.trajectory, self.curve_yaw, self.trajectory_fn)
 
-    def law_impl(self):
-        """The control law, :func:`jaxusv.model.control.law`'s signature less the name."""
-        return resolve_law(self.law, self.law_fn)
-
 
 def integration(cfg) -> dict:
-    """The :class:`Settings` fields set by a config's ``[simulation]`` integrator keys (R15),
-    ``"auto"`` resolved by :meth:`jaxusv.config.Config.integrator`."""
-    sim = cfg.simulation
-    return {"integrator": cfg.integrator(), "pair": sim.pair, "rtol": sim.rtol, "atol": sim.atol,
-            "max_substeps": sim.max_substeps}
+    """The :class:`Settings` fields set by a config's ``[simulation]`` integrator keys (R15):
+    the integrator object of :meth:`jaxusv.config.Config.integrator`."""
+    return {"integrator": cfg.integrator()}
 
 
 class InitialState(NamedTuple):
     eta: jnp.ndarray        # (3,)
     nu: jnp.ndarray         # (3,)
-    theta_hat: jnp.ndarray  # (8,)
+    theta_hat: Any          # the law's initial state z (Law.state's structure; (8,) for RC / NTTC)
 
 
 class Params(NamedTuple):
@@ -126,10 +130,11 @@ class Params(NamedTuple):
     vessel: VesselParams
     trajectory: TrajectoryParams
     region: RegionParams
-    gains: Gains
+    gains: Any                  # the law's params (Law.params' structure: a model.control.Gains for RC / NTTC)
     waves: wv.WaveParams
     time_constant: jnp.ndarray  # (3,) actuator lag T (R14), 0 = none
     initial: InitialState
+    control: ControllerParams = None  # [controller] kp, eps, tau_max: ctx.tau_max, a user law's metrics
 
 
 class Plant(NamedTuple):
@@ -138,7 +143,7 @@ class Plant(NamedTuple):
 
     eta: tuple      # (3)
     nu: tuple       # (3)
-    theta_hat: tuple  # (8)
+    theta_hat: Any  # the law's state z, every array leaf as a tuple of scalars (model.law.to_components)
     tau_act: tuple  # (3) actuator output (R14); () without lag
 
 
@@ -146,7 +151,7 @@ class State(NamedTuple):
     plant: Plant
     wave: tuple            # 3 pairs (x1, x2): wave filter states; (3, 2) in Rollout.final
     held_tau: tuple        # (3) sampled-mode hold; () in continuous mode
-    held_theta_dot: tuple  # (8)
+    held_theta_dot: Any    # the held z_dot (sampled mode); () in continuous mode
     diverged: jnp.ndarray  # () bool, sticky
     stepper: tuple = ()    # adaptive.Stepper (adaptive integrator); () with RK4
 
@@ -157,7 +162,7 @@ class Record(NamedTuple):
     nu: jnp.ndarray
     tau: jnp.ndarray
     delta_eta: jnp.ndarray
-    theta_hat: jnp.ndarray
+    theta_hat: jnp.ndarray  # the law's state, flattened (model.law.flat): (n, 8) for RC / NTTC
 
 
 class Rollout(NamedTuple):
@@ -172,14 +177,21 @@ def cast(params: Params, dtype) -> Params:
 
 
 def _components(params: Params) -> Params:
-    """Every (n,) leaf as a tuple of n scalars: the layout inside the scan (see jaxusv.model.vec).
-    Done once, outside the loop."""
-    return jax.tree_util.tree_map(lambda x: vec.of(x) if x.ndim == 1 else x, params)
+    """Every array leaf as a tuple of its scalars: the layout inside the scan (see jaxusv.model.vec,
+    :func:`jaxusv.model.law.to_components`).  Done once, outside the loop."""
+    return lw.to_components(params)
 
 
-def _law(s: Settings, p: Params, t, plant: Plant):
-    return s.law_impl()(s.eta0_fn(), p.vessel, p.trajectory, p.region, p.gains, t, plant.eta, plant.nu,
-                        plant.theta_hat)
+def _law(s: Settings, p: Params, t, plant: Plant) -> lw.LawOutput:
+    tau_max = p.control.tau_max if p.control is not None else None
+    return lw.evaluate(s.law, s.eta0_fn(), p.vessel, p.trajectory, p.region, tau_max, p.gains, t,
+                       plant.eta, plant.nu, plant.theta_hat)
+
+
+def _measure(s: Settings, p: Params):
+    """The kp and eps the metrics' potential P and the fast-mode reference velocity (R15) use:
+    a built-in law's own gains, the [controller] values for a user law."""
+    return p.gains if s.law.builtin else p.control
 
 
 def _applied(s: Settings, p: Params, plant: Plant, tau_cmd):
@@ -195,7 +207,7 @@ def _vector_field(s: Settings, p: Params, t, plant: Plant, tau_wave, held):
         (tau_cmd, theta_dot), d = held, None
     else:
         out = _law(s, p, t, plant)
-        tau_cmd, theta_dot, d = out.tau, out.theta_hat_dot, out.delta_eta
+        tau_cmd, theta_dot, d = out.tau, out.z_dot, out.delta_eta
     tau = _applied(s, p, plant, tau_cmd)
     if s.lag:
         tau_act_dot = tuple(jnp.where(T > 0, (c - a) / jnp.where(T > 0, T, 1.0), 0.0)
@@ -207,17 +219,7 @@ def _vector_field(s: Settings, p: Params, t, plant: Plant, tau_wave, held):
     return Plant(eta_dot(plant.eta, nu), solve_mass(v, rhs), theta_dot, tau_act_dot), (tau, d)
 
 
-def rk4(f, t, x, dt):
-    """One classic RK4 step of x' = f(t, x) for a pytree x; ``f`` returns (x', aux).
-    Returns (x_next, aux of the first stage)."""
-    add = lambda a, b, c: jax.tree_util.tree_map(lambda ai, bi: ai + c * bi, a, b)
-    k1, aux = f(t, x)
-    k2, _ = f(t + 0.5 * dt, add(x, k1, 0.5 * dt))
-    k3, _ = f(t + 0.5 * dt, add(x, k2, 0.5 * dt))
-    k4, _ = f(t + dt, add(x, k3, dt))
-    x_next = jax.tree_util.tree_map(
-        lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
-    return x_next, aux
+rk4 = RK4.step
 
 
 def initial_state(s: Settings, p: Params) -> State:
@@ -225,21 +227,28 @@ def initial_state(s: Settings, p: Params) -> State:
     z = jnp.zeros((), s.dtype)
     init = p.initial
     # States a configuration does not use are empty tuples: nothing carried through the loop.
-    plant = Plant(vec.of(init.eta, 3), vec.of(init.nu, 3), vec.of(init.theta_hat, 8), (z,) * 3 if s.lag else ())
+    theta = lw.to_components(init.theta_hat)
+    plant = Plant(vec.of(init.eta, 3), vec.of(init.nu, 3), theta, (z,) * 3 if s.lag else ())
     sampled = s.sampling == "sampled"
-    return State(plant, wv.initial_state(s.dtype), (z,) * 3 if sampled else (), (z,) * 8 if sampled else (),
+    held_theta_dot = jax.tree_util.tree_map(lambda x: jnp.zeros((), s.dtype), theta) if sampled else ()
+    return State(plant, wv.initial_state(s.dtype), (z,) * 3 if sampled else (), held_theta_dot,
                  jnp.array(False), adaptive.init_stepper(s.dt, s.dtype) if s.adaptive else ())
 
 
-def as_arrays(state: State) -> State:
-    """A state with its vectors stacked: (3,), (8,) and the (3, 2) wave state (unused
-    states as zeros)."""
+def as_arrays(s: Settings, state: State) -> State:
+    """A state with its vectors stacked: (3,), the law's state as ``Law.state`` (``(8,)`` for
+    RC / NTTC) and the (3, 2) wave state (unused states as zeros)."""
     dtype = state.plant.eta[0].dtype
-    arr = lambda x, n: vec.stack(x) if x else jnp.zeros(jnp.shape(state.plant.eta[0]) + (n,), dtype)
-    plant = Plant(arr(state.plant.eta, 3), arr(state.plant.nu, 3), arr(state.plant.theta_hat, 8),
+    lead = jnp.shape(state.plant.eta[0])
+    arr = lambda x, n: vec.stack(x) if x else jnp.zeros(lead + (n,), dtype)
+    like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(lead + np.shape(x), dtype), s.law.state)
+    zeros = lambda: jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, dtype), like)
+    z = lambda c: lw.from_components(c, like)
+    plant = Plant(arr(state.plant.eta, 3), arr(state.plant.nu, 3), z(state.plant.theta_hat),
                   arr(state.plant.tau_act, 3))
+    held = z(state.held_theta_dot) if s.sampling == "sampled" else zeros()
     return State(plant, jnp.stack([vec.stack(w) for w in state.wave]), arr(state.held_tau, 3),
-                 arr(state.held_theta_dot, 8), state.diverged, state.stepper)
+                 held, state.diverged, state.stepper)
 
 
 def _time(s: Settings, k):
@@ -255,7 +264,7 @@ def _hold(s: Settings, p: Params, k, state: State) -> State:
 
     def sample(st):
         out = _law(s, p, _time(s, k), st.plant)
-        return st._replace(held_tau=out.tau, held_theta_dot=out.theta_hat_dot)
+        return st._replace(held_tau=out.tau, held_theta_dot=out.z_dot)
 
     if s.period_steps == 1:
         return sample(state)
@@ -280,12 +289,12 @@ def _interval(s: Settings, p: Params, t, state: State, tau_wave, acc, differenti
     """Continuous mode, adaptive: the hold interval [t_k, t_k + dt] in error-controlled substeps."""
     def f(tt, x):
         dx, (tau, d) = _vector_field(s, p, tt, x, tau_wave, None)
-        return dx, (tau, d, rg.potential(p.region, p.gains.kp, rg.scaled(p.region, d)))
+        return dx, (tau, d, rg.potential(p.region, _measure(s, p).kp, rg.scaled(p.region, d)))
 
     def add(a, tt, h, aux, integrals):
         return mt.accumulate_span(a, p.region, tt, h, aux[0], aux[1], *integrals)
 
-    plant, stepper, acc, tries = adaptive.interval(adaptive.PAIRS[s.pair], s.controller(), f, add, t, s.dt,
+    plant, stepper, acc, tries = adaptive.interval(s.integrator.tableau, s.integrator.controller, f, add, t, s.dt,
                                                    state.plant, state.stepper, acc, differentiable,
                                                    skip=state.diverged)
     # A vmapped while loop runs until its slowest lane is done: that is what the batch pays.
@@ -300,16 +309,18 @@ def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State
     held = (state.held_tau, state.held_theta_dot)
     stepper = state.stepper
     if s.sampling == "continuous":  # the fast-mode criterion (R15)
-        nu_re = reference_velocity(s.eta0_fn(), p.trajectory, p.region, p.gains, t, state.plant.eta, state.plant.nu)
+        nu_re = reference_velocity(s.eta0_fn(), p.trajectory, p.region, _measure(s, p), t, state.plant.eta,
+                                   state.plant.nu)
         acc = mt.observe_reference(acc, nu_re)
     if s.adaptive:
         plant, stepper, acc = _interval(s, p, t, state, tau_wave, acc, differentiable)
     else:
         # Continuous mode: the first RK4 stage is the law at x_k, so it also gives tau_k.
-        plant, (tau_k, d_k) = rk4(lambda tt, x: _vector_field(s, p, tt, x, tau_wave, held), t, state.plant, s.dt)
+        plant, (tau_k, d_k) = s.integrator.step(lambda tt, x: _vector_field(s, p, tt, x, tau_wave, held), t,
+                                                state.plant, s.dt)
         if d_k is None:
             d_k = _delta_eta(s, p, t, state.plant.eta)
-        acc = mt.accumulate(acc, p.region, p.gains.kp, t, tau_k, d_k, state.diverged)
+        acc = mt.accumulate(acc, p.region, _measure(s, p).kp, t, tau_k, d_k, state.diverged)
 
     wave = state.wave
     if s.waves:  # hold interval (k + 1) // wave_hold ends after this step: advance with its draws
@@ -319,7 +330,7 @@ def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State
         else:
             wave = jax.lax.cond((k + 1) % s.wave_hold == 0, advance, lambda w: w, wave)
 
-    finite = [jnp.isfinite(x) for x in plant.eta + plant.nu + plant.theta_hat]
+    finite = [jnp.isfinite(x) for x in list(plant.eta + plant.nu) + jax.tree_util.tree_leaves(plant.theta_hat)]
     bad = ~functools.reduce(jnp.logical_and, finite) | functools.reduce(
         jnp.logical_or, [jnp.abs(x) > s.divergence_bound for x in plant.nu])
     diverged = state.diverged | bad
@@ -331,7 +342,7 @@ def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State
 def _sample(s: Settings, p: Params, k, state: State) -> Record:
     tau, d = _observe(s, p, k, state)
     pl = state.plant
-    return Record(_time(s, k), *(vec.stack(x) for x in (pl.eta, pl.nu, tau, d, pl.theta_hat)))
+    return Record(_time(s, k), *(vec.stack(x) for x in (pl.eta, pl.nu, tau, d)), lw.flat(pl.theta_hat, s.dtype))
 
 
 def _run_steps(s, p, wave_model, key, k0, n, carry, checkpoint=False):
@@ -354,7 +365,7 @@ STEP_CARRY_BUDGET = 512 * 2**20
 def carry_bytes(s: Settings) -> int:
     """Bytes of the scan carry (state and metric accumulators) of one trajectory."""
     z = jnp.zeros((3,), s.dtype)
-    init = InitialState(z, z, jnp.zeros((8,), s.dtype))
+    init = InitialState(z, z, jax.tree_util.tree_map(lambda x: jnp.zeros(np.shape(x), s.dtype), s.law.state))
     p = Params(**{**dict.fromkeys(Params._fields), "initial": init})  # initial_state reads only p.initial
     shapes = jax.eval_shape(lambda: (initial_state(s, p), mt.init_accumulator(s.dtype)))
     return sum(int(x.size) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(shapes))
@@ -431,4 +442,4 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
         metrics = mt.finalise(acc, s.n_steps, s.t_final, state.plant.eta, d_N, state.diverged)
     if s.sampling != "continuous":  # not tracked: the held law has no fast mode
         metrics = metrics._replace(max_nu_re=jnp.asarray(jnp.nan, s.dtype))
-    return Rollout(metrics, record, as_arrays(state))
+    return Rollout(metrics, record, as_arrays(s, state))

@@ -39,7 +39,9 @@ class Result:
     seeds: list
     wall_time_s: float      # compile + run
     compile_time_s: float = float("nan")
-    law: str = ""           # the law that ran: controller.law, or "user" for a law_fn
+    law: str = ""           # the name of the law that ran ("user" for a law_fn)
+    law_origin: str = ""    # where it came from: "builtin", "module:attribute", "python" or "law_fn"
+    integrator: object = None  # the integrator object that ran (jaxusv.sim.integrators)
 
     def __getitem__(self, name):
         return self.record[name] if name in self.record else self.metrics[name]
@@ -58,19 +60,21 @@ class Result:
 
 
 def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Optional[Callable] = None,
-             law_fn: Optional[Callable] = None, record: bool = True) -> Result:
+             law=None, law_fn: Optional[Callable] = None, record: bool = True) -> Result:
     """Run one config (a :class:`Config`, a TOML path, a dict, or None for the defaults).
 
     ``changes`` applies ``{"section.key": value}`` overrides; ``trajectory_fn`` is an
-    optional user trajectory ``eta0(TrajectoryParams, t, eta) -> (3,)``; ``law_fn`` an
-    optional user control law in place of ``controller.law``,
+    optional user trajectory ``eta0(TrajectoryParams, t, eta) -> (3,)``; ``law`` a
+    :class:`jaxusv.Law` in place of ``controller.law`` (run with its own params and state,
+    ``[controller.params]`` applied); ``law_fn`` the older form of a user law,
     ``law_fn(ctx, t, eta (3,), nu (3,), theta_hat (8,)) -> (tau (3,), theta_hat_dot (8,))``
-    with ``ctx`` a :class:`jaxusv.model.control.LawContext` (``Result.law`` is then ``"user"``).
+    with ``ctx`` a :class:`jaxusv.model.law.LawContext` whose ``gains`` are the config's
+    (``Result.law`` is then ``"user"``).
     """
     cfg = config if isinstance(config, Config) else load_config(config)
     if changes:
         cfg = cfg.updated(changes)
-    settings, params = build(cfg, trajectory_fn, record, law_fn=law_fn)
+    settings, params = build(cfg, trajectory_fn, record, law_fn=law_fn, law=law)
     check_size(settings)
     seed = cfg.simulation.seed
     key = trajectory_key(seed, 0)
@@ -81,4 +85,5 @@ def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Opti
     wall = time.perf_counter() - start
     metrics = {k: np.asarray(v)[None] for k, v in out.metrics._asdict().items()}
     rec = {k: np.asarray(v)[None] for k, v in out.record._asdict().items()} if record else {}
-    return Result(cfg, metrics, rec, [seed], wall, compiled_at - start, settings.law)
+    return Result(cfg, metrics, rec, [seed], wall, compiled_at - start, settings.law.name, settings.law.origin,
+                  settings.integrator)
