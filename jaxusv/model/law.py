@@ -199,9 +199,9 @@ def checked_param(law: Law, name: str, value) -> np.ndarray:
         raise LawError(f"law {law.name!r}: param {name!r} must have the structure and shape of its default "
                        f"({structure(like)[1]}), got {value!r}") from None
     if structure(v) != structure(like) or not all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(v)):
-        got = structure(v)[1] if structure(v)[0] == structure(like)[0] else repr(value)
-        raise LawError(f"law {law.name!r}: param {name!r} must be finite numbers of shape "
-                       f"{', '.join(map(str, structure(like)[1]))}, got {got}")
+        shapes = lambda t: ", ".join(map(str, structure(t)[1]))
+        got = shapes(v) if structure(v)[0] == structure(like)[0] else repr(value)
+        raise LawError(f"law {law.name!r}: param {name!r} must be finite numbers of shape {shapes(like)}, got {got}")
     return v
 
 

@@ -39,10 +39,23 @@ def batched_rollout(settings: Settings, in_axes, checkpoint: bool = False):
     return jax.vmap(lambda p, k: rollout(settings, p, k, checkpoint=checkpoint), in_axes=(in_axes, 0))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
 def run_batch(settings: Settings, in_axes, params: Params, keys) -> Rollout:
-    """Jitted one-level batch: trajectory i uses the i-th slice of batched leaves and keys[i]."""
-    return batched_rollout(settings, in_axes)(params, keys)
+    """Jitted one-level batch: trajectory i uses the i-th slice of batched leaves and keys[i].
+    ``in_axes`` is static, held as (treedef, leaves): a law's params may be a dict."""
+    return _run_batch(settings, *_static_axes(in_axes), params, keys)
+
+
+def _static_axes(in_axes) -> tuple:
+    leaves, treedef = jax.tree_util.tree_flatten(in_axes, is_leaf=lambda x: x is None)
+    return treedef, tuple(leaves)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _run_batch(settings: Settings, treedef, leaves: tuple, params: Params, keys) -> Rollout:
+    return batched_rollout(settings, jax.tree_util.tree_unflatten(treedef, leaves))(params, keys)
+
+
+run_batch.lower = lambda settings, in_axes, params, keys: _run_batch.lower(settings, *_static_axes(in_axes), params, keys)
 
 
 def keys_for(seed: int, indices) -> jnp.ndarray:

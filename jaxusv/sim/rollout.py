@@ -426,7 +426,7 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
 
     record = None
     if s.record:
-        flat = lambda r: r.reshape((-1,) + r.shape[2:])
+        flat = lambda r: r.reshape((r.shape[0] * r.shape[1],) + r.shape[2:])  # explicit: a stateless law records (n, 0)
         recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([flat(a), b])[:: R // g], recs, recs_tail)
         # The last sample is the final state x_N; it stands for k = (N // R) R (= N when R divides N).
         recs = jax.tree_util.tree_map(lambda r: r[: s.n_samples - 1], recs)
