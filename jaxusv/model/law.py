@@ -104,7 +104,9 @@ class Law:
     the structure and shapes of their params and state are; the parameter *values* do not
     enter, so :meth:`with_params` gives a law that reuses the compiled program.  To read or
     replace one named parameter inside a traced ``Params``: :func:`get_param` /
-    :func:`set_param` on ``params.gains`` (``p._replace(gains=set_param(p.gains, "kd", x))``).
+    :func:`set_param` on ``params.gains`` (``p._replace(gains=set_param(p.gains, "kd", x))``);
+    :attr:`param_names` lists the names (a dict's in sorted order, as JAX flattens it; a
+    NamedTuple's in field order), :func:`checked_param` converts and checks a value for one.
     """
 
     name: str

@@ -164,7 +164,9 @@ class MonteCarloResult:
                   "gain_label": ("gain_set", list(self.meta["gain_sets"][name])),
                   "level_label": ("level", list(self.meta["levels"]))}
         rec = self._records(name)
-        t = results.add_records(data, {k: rec[k] for k in RECORD_FIELDS if k in rec}, ("record",))
+        origin = self.summary.get("mode", {}).get("law_origins", {}).get(name, "")
+        t = results.add_records(data, {k: rec[k] for k in RECORD_FIELDS if k in rec}, ("record",),
+                                origin not in results.THETA_ORIGINS)
         if t is not None:
             coords["time"] = results.time_coord(t)
             coords["record"] = rec["index"]
