@@ -343,3 +343,51 @@ def test_user_trajectory_with_wrong_output_is_named(name):
 def test_user_trajectory_that_fails_says_how_it_was_called():
     with pytest.raises(TypeError, match=r"^trajectory_fn: calling it as fn\(TrajectoryParams, t: \(\) float64"):
         jaxusv.simulate(None, changes=SHORT, trajectory_fn=lambda p, t, e: p.no_such_field)
+
+
+# --- law fingerprint on resume ---
+# A Monte Carlo run of a user law records the law (name, origin, code, params, state): resuming it
+# with the law's code changed, or with the law gone, is refused in one line that names the law.
+
+LAW_MODULE = """
+import jax.numpy as jnp
+import jaxusv
+
+GAIN = {gain}
+
+
+def damper(params, ctx, t, eta, nu, z):
+    return -GAIN * params["kd"] * nu, None
+
+
+LAW = jaxusv.Law("damper", damper, params={{"kd": jnp.array([5.0, 5.0, 1.0])}})
+"""
+
+
+def test_resume_refuses_a_changed_or_missing_user_law(tmp_path, monkeypatch, capsys):
+    import importlib
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)  # an edited module is read again, not its .pyc
+
+    def write_law(gain):
+        (tmp_path / "fp_law.py").write_text(LAW_MODULE.format(gain=gain))
+        sys.modules.pop("fp_law", None)
+        importlib.invalidate_caches()
+
+    write_law(1.0)
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[simulation]\nt_final = 0.5\nrecord_every = 10\nintegrator = "rk4"\n'
+                   '[controller]\nlaw = "fp_law:LAW"\n[montecarlo]\nseeds = 2\nlane = 1\nchunk_size = 1\n')
+    out = tmp_path / "mc"
+    assert cli.main(["montecarlo", str(cfg), "--out", str(out), "--quiet"]) == 0
+    write_law(2.0)  # a number the law reads by global name is part of its code
+    code, err = _run(capsys, "montecarlo", "--resume", str(out), "--quiet")
+    _assert_refused(code, err, "the law 'damper' (fp_law:LAW) differs")
+    assert "its code" in err
+    (tmp_path / "fp_law.py").unlink()
+    sys.modules.pop("fp_law", None)
+    code, err = _run(capsys, "montecarlo", "--resume", str(out), "--quiet")
+    _assert_refused(code, err, "controller.law: module 'fp_law' does not import")
+    write_law(1.0)
+    assert cli.main(["montecarlo", "--resume", str(out), "--quiet"]) == 0
