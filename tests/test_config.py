@@ -141,3 +141,22 @@ def test_python_m_entry_point_reports_errors(tmp_path):
     p = subprocess.run([sys.executable, "-m", "jaxusv", "simulate", "missing.toml", "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "missing.toml" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_user_law_and_its_params_are_config_keys():
+    """controller.law names a built-in law or "module:attribute"; [controller.params] holds numbers
+    or lists of numbers by name (checked against the law where it is resolved, jaxusv.laws), kept
+    in the resolved config; the integrator is resolved once into an object."""
+    from jaxusv.sim.integrators import RK4, Adaptive
+
+    cfg = load_config({"controller": {"law": "my_pkg.laws:PID", "params": {"kd": [6.0, 6.0, 2.0], "ki": 0.1}}})
+    assert cfg.controller.law == "my_pkg.laws:PID" and cfg.controller.params == {"kd": [6.0, 6.0, 2.0], "ki": 0.1}
+    assert load_config(cfg.to_dict()).controller.params == cfg.controller.params  # round trip
+    assert "params" not in load_config(None).to_dict()["controller"]
+    assert "controller.params.kd[1]" in err({"controller": {"law": "m:L", "params": {"kd": [1.0, "x"]}}})
+    assert "controller.params" in err({"controller": {"law": "m:L", "params": 3}})
+    m = err({"controller": {"law": "not a spec"}})
+    assert m.startswith("controller.law:") and "module:attribute" in m
+    assert load_config(None).integrator() == Adaptive()  # "auto" in continuous mode without a lag
+    assert load_config(None, {"simulation.integrator": "rk4"}).integrator() == RK4()
+    assert load_config(None, {"simulation.rtol": 1e-8}).integrator() == Adaptive(rtol=1e-8)

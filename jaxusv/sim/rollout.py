@@ -190,8 +190,8 @@ def _law(s: Settings, p: Params, t, plant: Plant) -> lw.LawOutput:
 
 def _measure(s: Settings, p: Params):
     """The kp and eps the metrics' potential P and the fast-mode reference velocity (R15) use:
-    a built-in law's own gains, the [controller] values for a user law."""
-    return p.gains if s.law.builtin else p.control
+    the gains of a built-in law or a ``law_fn`` (the config's), the [controller] values for a user law."""
+    return p.gains if s.law.origin in ("builtin", "law_fn") else p.control
 
 
 def _applied(s: Settings, p: Params, plant: Plant, tau_cmd):
