@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -103,6 +104,8 @@ def cmd_convergence(args) -> int:
             raise ConfigError(f"--dt: must be a finite step > 0 s, got {dt!r}", key="--dt")
     if args.r15 and args.dt:
         raise ConfigError("--dt: --r15 sets the steps itself; give one of --r15 or --dt", key="--dt")
+    if args.json:
+        io.write_target(args.json)  # a FIFO, a device or a directory is refused before the study runs
     cfg = _load(args)
     dts = R15_DTS if args.r15 else args.dt
     result = study(cfg, levels=args.levels, progress=not args.quiet, dts=dts,
@@ -125,29 +128,34 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float64 is the default precision
-    use_compilation_cache()
-
     argv = list(sys.argv[1:] if argv is None else argv)
     traceback = "--traceback" in argv  # before or after the subcommand
     argv = [a for a in argv if a != "--traceback"]
-    ap = _parser()
-    args = ap.parse_args(argv)
-    handler = COMMANDS.get(args.command) or commands.HANDLERS[args.command]
+    formatwarning = warnings.formatwarning
+    if not traceback:
+        warnings.formatwarning = _warning_line
     try:
+        use_compilation_cache()
+        args = _parser().parse_args(argv)
+        handler = COMMANDS.get(args.command) or commands.HANDLERS[args.command]
         with warnings.catch_warnings():
             if not traceback:  # NumPy's empty-slice / NaN warnings are not the user's business
                 warnings.filterwarnings("ignore", category=RuntimeWarning)
             return handler(args)
     except (ConfigError, OutputError) as e:
-        if traceback:
-            raise
-        print(f"jaxusv: error: {_one_line(str(e))}", file=sys.stderr)
+        if traceback:  # the traceback instead of the one line; the exit status stays that of bad input
+            import traceback as tb
+
+            tb.print_exc()
+        else:
+            print(f"jaxusv: error: {_one_line(str(e))}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt:
         print("jaxusv: interrupted; results already written are kept", file=sys.stderr)
         return 130
     finally:
         io.release()
+        warnings.formatwarning = formatwarning
 
 
 #: Where the command line keeps compiled kernels between runs; "off" disables the cache.
@@ -175,12 +183,23 @@ def use_compilation_cache() -> None:
     path = cache_dir()
     if path is None:
         return
-    try:
+    try:  # a read-only home or cache: run uncached rather than fail, and say so in one line
         path.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # a read-only home: run uncached rather than fail
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".jaxusv-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        why = (e.strerror or str(e)).lower()
+        print(f"jaxusv: warning: compilation cache {path} is not writable ({why}); running without it "
+              f"(set {CACHE_ENV}=off to silence this)", file=sys.stderr)
+        return
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _warning_line(message, category, filename, lineno, line=None) -> str:
+    """A warning printed by the command line: one line, without the source line that raised it."""
+    return f"jaxusv: warning: {_one_line(str(message))}\n"
 
 
 def _one_line(message: str, limit: int = 400) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from typing import Any, Mapping, Optional, Union
 
 
 from .model import vessel as vs
-from .validate import ConfigError, check_number, check_value, key_name, plain, show  # noqa: F401 (re-exported)
+from .validate import INT32_MAX, ConfigError, check_count, check_number, check_value, key_name, plain, show  # noqa: F401 (re-exported)
 
 PI = math.pi
 
@@ -33,7 +34,7 @@ def _opt(default, **meta):
 class Simulation:
     t_final: float = _opt(200.0, positive=True)
     dt: float = _opt(0.005, positive=True)
-    record_every: int = _opt(100, positive=True)
+    record_every: int = _opt(100, positive=True, maximum=INT32_MAX)
     precision: str = _opt("float64", choices=("float64", "float32"))
     seed: int = _opt(0, nonnegative=True, maximum=2**63 - 1)  # jax.random.key takes int64
     divergence_bound: float = _opt(100.0, positive=True)
@@ -45,7 +46,7 @@ class Simulation:
     pair: str = _opt("dopri5", choices=("dopri5", "bosh3"))
     rtol: float = _opt(1e-10, positive=True)  # 1e-10: RMS tau within 0.04 % of the limits (Table 2, seed 0)
     atol: float = _opt(1e-10, positive=True)
-    max_substeps: int = _opt(100_000, positive=True)  # adaptive attempts per hold interval
+    max_substeps: int = _opt(100_000, positive=True, maximum=INT32_MAX)  # adaptive attempts per hold interval (int32 counter)
 
 
 @dataclass(frozen=True)
@@ -218,7 +219,7 @@ class Config:
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ConfigError(f"simulation.t_final: {sim.t_final:g} s must be a whole number of simulation.dt = "
                               f"{sim.dt:g} s steps (t_final / dt = {steps:.6g})", key="simulation.t_final")
-        n_steps = int(round(steps))
+        n_steps = check_count("simulation.t_final", int(round(steps)), what="the step counter t_final / dt")
         if sim.record_every > n_steps or n_steps % sim.record_every:
             start = min(sim.record_every, n_steps)
             near = next((d for d in range(start, max(start - 10**5, 0), -1) if n_steps % d == 0), 1)
@@ -348,6 +349,9 @@ def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optiona
         raw = {}
     elif isinstance(source, Mapping):
         raw = plain(source)
+    elif not isinstance(source, (str, os.PathLike)):
+        raise ConfigError(f"config: expected a Config, a TOML path or example name, a mapping of sections or None, "
+                          f"got {type(source).__name__} {show(source)}", key="config")
     else:
         from . import examples
 

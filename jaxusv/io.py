@@ -1,9 +1,15 @@
 """Run directories: ``summary.json`` and ``trajectories.npz`` (docs/MODEL.md §9), written atomically.
 
 A run claims its output directory when it starts (:func:`prepare_dir` creates a lock
-file with ``O_EXCL``), so two runs aimed at the same directory cannot both write
-there; every file is written to a temporary name and renamed into place, with the
+file holding its pid, atomically), so two runs aimed at the same directory cannot both
+write there; every file is written to a temporary name and renamed into place, with the
 permissions the user's umask gives a new file (not ``mkstemp``'s 0600).
+
+What a write may replace: a regular file, or nothing.  A target that is a directory, a
+device (``/dev/full``), a FIFO or a socket is refused with one line -- a rename would put a
+regular file in its place, and writing into it would not be atomic.  A symbolic link is
+followed: the file it points to is replaced (the temporary file is made beside that file)
+and the link is kept; a dangling link is refused.
 """
 from __future__ import annotations
 
@@ -13,6 +19,7 @@ import json
 import math
 import os
 import platform
+import stat
 import sys
 import tempfile
 from pathlib import Path
@@ -42,13 +49,54 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _lock_pid(lock: Path):
+    """(pid, text) of a lock file: pid None when the file holds no process id (empty, garbage)."""
+    try:
+        text = lock.read_bytes()[:64].decode("ascii", "replace").strip()
+    except OSError:
+        return None, ""
+    return (int(text), text) if text.isdigit() and int(text) > 0 else (None, text)
+
+
 def _stale_lock(path: Path) -> bool:
     """A lock left by a process that no longer runs (killed with -9, power loss)."""
+    pid, _ = _lock_pid(path / LOCK)
+    return pid is not None and pid != os.getpid() and not _pid_alive(pid)
+
+
+def live_writer(path) -> bool:
+    """Whether another live process holds the lock of directory ``path``."""
+    pid, _ = _lock_pid(Path(path) / LOCK)
+    return pid is not None and pid != os.getpid() and _pid_alive(pid)
+
+
+def _bad_lock(path: Path, lock: Path, text: str) -> OutputError:
+    held = repr(text[:20]) if text else "nothing"
+    return OutputError(f"--out {path}: {lock.name} is a jaxusv lock file but holds {held}, not a process id "
+                       f"(damaged, or a run stopped as it started); if no jaxusv run writes to {path}, "
+                       f"remove it: rm {lock}")
+
+
+def _create_lock(lock: Path) -> None:
+    """Create ``lock`` holding this pid, atomically (a hard link of a finished file), so no other
+    process can see it empty; where links are not supported, ``O_EXCL`` and a write."""
+    fd, tmp = tempfile.mkstemp(dir=lock.parent, prefix=f"{lock.name}.", suffix=".tmp")
     try:
-        pid = int((path / LOCK).read_text().strip() or "0")
-    except (OSError, ValueError):
-        return False
-    return pid != os.getpid() and not _pid_alive(pid)
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        os.chmod(tmp, 0o644)
+        try:
+            os.link(tmp, lock)
+            return
+        except FileExistsError:
+            raise
+        except OSError:
+            pass
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+    finally:
+        os.unlink(tmp)
 
 
 _HELD: dict = {}  # lock path -> True if this process created the directory
@@ -82,6 +130,8 @@ atexit.register(release)
 def prepare_dir(path, force: bool = False) -> Path:
     """Create ``path`` and claim it for this process; refuse a non-empty one unless ``force``,
     and refuse one another live run is writing to, ``force`` or not."""
+    if not str(path).strip():
+        raise OutputError("--out: an empty path; give a directory (--out . for the current one)")
     path = Path(path)
     if path.is_symlink() and not path.exists():
         raise OutputError(f"--out {path}: is a dangling symbolic link")
@@ -95,6 +145,10 @@ def prepare_dir(path, force: bool = False) -> Path:
     lock = path / LOCK
     if lock.exists() and _stale_lock(path):
         lock.unlink(missing_ok=True)
+    if lock.exists() or lock.is_symlink():
+        pid, text = _lock_pid(lock)
+        if pid is None or not lock.is_file():
+            raise _bad_lock(path, lock, text if lock.is_file() else "no file")
     if path.exists() and not force and any(p.name != LOCK for p in path.iterdir()):
         raise OutputError(f"--out {path}: directory is not empty (use --force to overwrite)")
     if _mine(lock):  # claimed earlier by this process: the claim holds
@@ -102,16 +156,14 @@ def prepare_dir(path, force: bool = False) -> Path:
     created = not path.exists()
     try:
         path.mkdir(parents=True, exist_ok=True)
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        _create_lock(lock)
     except FileExistsError:
-        raise OutputError(f"--out {path}: another jaxusv run (pid {lock.read_text().strip() or '?'}) "
+        raise OutputError(f"--out {path}: another jaxusv run (pid {_lock_pid(lock)[1] or '?'}) "
                           f"is writing there") from None
     except OSError as e:
         if created and path.is_dir():
             path.rmdir()  # a refusal leaves nothing behind
         raise OutputError(f"--out {path}: cannot write there ({_why(e)})") from None
-    with os.fdopen(fd, "w") as f:
-        f.write(str(os.getpid()))
     _HELD[lock] = created
     return path
 
@@ -122,11 +174,67 @@ def _umask() -> int:
     return mask
 
 
+_KINDS = ((stat.S_ISDIR, "directory"), (stat.S_ISCHR, "character device"), (stat.S_ISBLK, "block device"),
+          (stat.S_ISFIFO, "FIFO (named pipe)"), (stat.S_ISSOCK, "socket"))
+
+
+def special(path) -> Optional[str]:
+    """What ``path`` is when it exists and is not a regular file (symbolic links followed):
+    "directory", "character device", ...; None for a regular file or nothing."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write ({_why(e)})") from None
+    if stat.S_ISREG(mode):
+        return None
+    return next((kind for test, kind in _KINDS if test(mode)), "special file")
+
+
+def write_target(path) -> Path:
+    """The file a write to ``path`` replaces: ``path``, or the file its symbolic link points to;
+    refuses a dangling link and a target that is not a regular file (module docstring)."""
+    if not str(path).strip():
+        raise OutputError("an empty file name; give a file path")
+    path = Path(path)
+    target = Path(os.path.realpath(path)) if path.is_symlink() else path
+    if path.is_symlink() and not target.exists():
+        raise OutputError(f"{path}: is a dangling symbolic link (to {os.readlink(path)}); not written")
+    kind = special(target)
+    if kind is not None:
+        via = f" (the target of symbolic link {path})" if target != path else ""
+        raise OutputError(f"{target}{via}: is a {kind}, not a regular file; jaxusv replaces files by an atomic "
+                          f"rename and does not write over a {kind}: give a file path")
+    return target
+
+
+def make_dir(path) -> Path:
+    """``mkdir -p path`` for an output folder; one :class:`OutputError` line if ``path`` (or a
+    parent) exists and is not a directory, or cannot be created."""
+    path = Path(path)
+    if not str(path).strip():
+        raise OutputError("an empty directory name; give a directory")
+    for p in (path, *path.absolute().parents):
+        if p.exists() or p.is_symlink():
+            kind = special(p) if p.exists() else "dangling symbolic link"
+            if kind != "directory":
+                raise OutputError(f"{path}: {'' if p == path else f'{p} '}is {('a ' + kind) if kind else 'a file'}, "
+                                  "not a directory")
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create the directory ({_why(e)})") from None
+    return path
+
+
 def atomic_write(path, write) -> None:
-    """Write via ``write(file_object)`` to a temporary file, then rename over ``path``.
+    """Write via ``write(file_object)`` to a temporary file, then rename over ``path``
+    (:func:`write_target`: a regular file or nothing; a symbolic link's target).
     The file gets the umask's permissions (0644 under the usual 022); an OS error
     (disk full, read-only directory) becomes one :class:`OutputError` line."""
-    path = Path(path)
+    path = write_target(path)
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as e:
@@ -164,6 +272,11 @@ def write_json(path, obj) -> None:
 
 def write_npz(path, arrays: dict) -> None:
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def write_text(path, text: str) -> None:
+    data = text.encode()
+    atomic_write(path, lambda f: f.write(data))
 
 
 def peak_rss_mib() -> Optional[float]:

@@ -11,7 +11,11 @@ PNG at 150 dpi by default, ``--format pdf`` or ``svg`` for vector figures.
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from pathlib import Path
+
+import numpy as np
 
 from . import commands, io
 from .montecarlo import plots as mcp
@@ -31,6 +35,9 @@ def kind_of(path) -> str:
     """"simulate", "montecarlo" or "tune", from DIR/summary.json; OutputError otherwise."""
     path = Path(path)
     summary = path / "summary.json"
+    if path.exists() and not path.is_dir():
+        raise io.OutputError(f"{path}: is a file, not a run directory; give the directory a run wrote "
+                             f"(jaxusv plot DIR)")
     if not path.is_dir():
         raise io.OutputError(f"{path}: no such directory")
     if not summary.exists():
@@ -56,8 +63,7 @@ def plot(path, out=None, fmt: str = "png") -> list:
     if kind == "montecarlo":
         return mcp.plot_dir(path, out, fmt)
     figs = simulate_figures(path) if kind == "simulate" else tune_figures(path)
-    out = Path(out) if out else path / "plots"
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.make_dir(Path(out) if out else path / "plots")
     return [mcp.save(fig, out / name, fmt) for name, fig in figs.items()]
 
 
@@ -83,22 +89,29 @@ def _style(ax) -> None:
 
 
 def simulate_figures(path: Path) -> dict:
-    """{"path", "errors", "inputs": Figure} of a simulate run directory (needs its trajectories.npz)."""
+    """{"path", "errors", "inputs": Figure} of a simulate run directory (needs its trajectories.npz;
+    NumPy and Matplotlib only)."""
     from matplotlib.figure import Figure
 
     from .sim import results
 
-    res = results.load(path)
+    try:
+        res = results.load(path)
+    except (KeyError, IndexError, TypeError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise io.OutputError(f"{path}: unreadable run files ({type(e).__name__}: {e})") from None
     if not res.record:
         raise io.OutputError(f"{path}: no trajectories.npz (the run kept no time series); nothing to plot")
-    ds = results.to_xarray(res)
-    t = ds["time"].values
-    eta, d = ds["eta"].values, ds["delta_eta"].values
+    try:
+        t = np.asarray(res.record["t"][0], float)
+        eta, d, tau = (np.asarray(res.record[k][0], float).reshape(len(t), 3) for k in ("eta", "delta_eta", "tau"))
+    except (KeyError, IndexError, ValueError) as e:
+        raise io.OutputError(f"{path / 'trajectories.npz'}: not the time series of a simulate run ({e})") from None
     centre = eta[:, :2] - d[:, :2]
-    a = ds.attrs
-    held = a["sampling"] == "sampled"
-    mode = (f"{a['law'].upper()}, " + (f"control sampled every {a['period']:g} s" if held else "continuous control")
-            + f", dt = {a['dt'] * 1e3:g} ms, waves {'on' if a['waves'] else 'off'}, seed {a['seed']}")
+    cfg = res.config
+    held = cfg.controller.sampling == "sampled"
+    law = res.law or cfg.controller.law
+    mode = (f"{law.upper()}, " + (f"control sampled every {cfg.controller.period:g} s" if held else "continuous control")
+            + f", dt = {cfg.simulation.dt * 1e3:g} ms, waves {'on' if cfg.waves.enabled else 'off'}, seed {res.seeds[0]}")
     figs = {}
 
     fig = Figure(figsize=(7.0, 6.0), layout="constrained")
@@ -116,7 +129,7 @@ def simulate_figures(path: Path) -> dict:
 
     for name, series, names, title in (
             ("errors", d, _ERRORS, "Tracking error eta - eta0 over time"),
-            ("inputs", ds["tau"].values, _INPUTS, "Applied inputs over time"
+            ("inputs", tau, _INPUTS, "Applied inputs over time"
              + (" (held between samples: drawn as steps)" if held else ""))):
         fig = Figure(figsize=(8.0, 6.5), layout="constrained")
         axes = fig.subplots(3, 1, sharex=True)

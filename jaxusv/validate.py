@@ -4,6 +4,11 @@
 :func:`check_number` / :func:`check_value` check one value against its field's metadata
 (``len``, ``choices``, ``positive``, ``nonnegative``, ``maximum``).  Cross-field checks live
 in :meth:`jaxusv.config.Config.check`.
+
+Integers end up in fixed-width machine integers (JAX loop counters and index arrays are
+int32, seeds int64), where a value past the limit wraps silently.  Every integer key is
+therefore bounded: by its field's ``maximum`` (:data:`INT32_MAX` for counts that reach an
+int32), and by :data:`INT64_MAX` where it names no tighter one.
 """
 from __future__ import annotations
 
@@ -12,6 +17,11 @@ import math
 from typing import Any, Mapping, Optional
 
 import numpy as np
+
+#: Largest value of an int32: step counters, substep counters and index arrays inside JAX.
+INT32_MAX = 2**31 - 1
+#: Largest value of an int64: any integer key without a tighter bound (seeds: ``jax.random.key``).
+INT64_MAX = 2**63 - 1
 
 
 class ConfigError(ValueError):
@@ -54,6 +64,12 @@ def check_number(where: str, value: Any, kind: type, meta: Mapping) -> Any:
             if not value.is_integer():
                 raise ConfigError(f"{where}: expected an integer, got {show(value)}", key=where)
             value = int(value)
+        limit = meta.get("maximum", INT64_MAX)
+        if value < -INT64_MAX - 1:
+            raise ConfigError(f"{where}: must be >= {-INT64_MAX - 1}, got {show(value)}", key=where)
+        if value > limit:
+            why = " (it is counted in an int32)" if limit == INT32_MAX else ""
+            raise ConfigError(f"{where}: must be <= {limit}{why}, got {show(value)}", key=where)
     else:
         value = float(value)
         if not math.isfinite(value):
@@ -88,3 +104,13 @@ def check_value(where: str, value: Any, f: dataclasses.Field, hint: Any) -> Any:
             raise ConfigError(f"{where}: got {show(value)}; allowed: {', '.join(map(repr, choices or ()))}", key=where)
         return value
     return check_number(where, value, hint, meta)
+
+
+def check_count(where: str, value: int, limit: int = INT32_MAX, what: str = "") -> int:
+    """Refuse a derived count (e.g. the number of steps t_final / dt) that would wrap the
+    fixed-width integer it is carried in; ``what`` says how the count arises."""
+    if value > limit:
+        kind = "an int32" if limit == INT32_MAX else "an int64" if limit == INT64_MAX else f"<= {limit}"
+        raise ConfigError(f"{where}: {what + ' = ' if what else ''}{value:,} is more than {kind} holds "
+                          f"(at most {limit:,})", key=where)
+    return value

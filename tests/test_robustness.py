@@ -7,11 +7,18 @@ compilation) and a few in a subprocess where the process boundary is the point.
 """
 import dataclasses
 import errno
+import json
 import math
 import os
+import pickle
+import shutil
+import socket
+import stat
+import struct
 import subprocess
 import sys
 import typing
+import zipfile
 
 import jax.numpy as jnp
 import numpy as np
@@ -184,7 +191,7 @@ def test_byte_order_mark_is_accepted(tmp_path):
     (["--set", "nodot=1"], "--set"),
     (["--set", "simulation.t_final=1.0001"], "simulation.t_final"),
     (["--set", "simulation.record_every=30", "--set", "simulation.t_final=1"], "simulation.record_every"),
-    (["--set", "simulation.t_final=1e7", "--set", "simulation.dt=1e-3", "--set", "simulation.record_every=1"],
+    (["--set", "simulation.t_final=2e6", "--set", "simulation.dt=1e-3", "--set", "simulation.record_every=1"],
      "GiB"),
 ])
 def test_cli_refusals_leave_nothing(tmp_path, capsys, argv, culprit):
@@ -194,9 +201,16 @@ def test_cli_refusals_leave_nothing(tmp_path, capsys, argv, culprit):
     assert not out.exists()
 
 
-def test_traceback_flag_after_the_subcommand(tmp_path):
-    with pytest.raises(ConfigError):
-        cli.main(["simulate", WAVES, "--out", str(tmp_path / "o"), "--set", "controller.law=bogus", "--traceback"])
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_traceback_flag_shows_the_traceback_and_keeps_the_exit_status(tmp_path, capsys, where):
+    """--traceback (before or after the subcommand) prints the traceback instead of the one
+    line; the exit status stays 2, that of bad input."""
+    argv = ["simulate", WAVES, "--out", str(tmp_path / "o"), "--set", "controller.law=bogus"]
+    argv = ["--traceback", *argv] if where == "before" else [*argv, "--traceback"]
+    code, err = _run(capsys, *argv)
+    assert code == 2
+    assert "Traceback (most recent call last)" in err and "ConfigError: controller.law" in err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("make,culprit", [
@@ -322,6 +336,363 @@ def test_command_line_keeps_compiled_kernels_between_runs(tmp_path):
 def test_command_flags_are_refused_not_replaced(capsys, argv, culprit):
     code, err = _run(capsys, *argv)
     _assert_refused(code, err, culprit)
+
+
+# --- reliability ---
+# Integer keys that would wrap, chunk files that are not what they claim, writes over special
+# files, and the small faults of the command line.  Each test reproduces a case of a sweep.
+
+#: Integer keys and values past the fixed-width integer each one reaches (validate.INT32_MAX /
+#: INT64_MAX): refused by validation, naming the key.
+WRAPPING = [
+    ("simulation.max_substeps", 2**31), ("simulation.max_substeps", 2**32 + 5),
+    ("simulation.record_every", 2**31), ("simulation.seed", 2**63), ("simulation.seed", 2**64 + 3),
+    ("montecarlo.seeds", 2**31), ("montecarlo.seed", 2**64), ("montecarlo.perturbations", 2**31),
+    ("montecarlo.chunk_size", 2**31), ("montecarlo.lane", 2**32), ("montecarlo.record", 2**31),
+    ("tuning.seed", 2**64), ("tuning.iterations", 2**64), ("tuning.seeds_per_iteration", 2**63),
+    ("tuning.es_directions", 2**64), ("tuning.checkpoint_every", 2**70), ("tuning.eval_trajectories", 2**64),
+]
+
+
+@pytest.mark.parametrize("key,value", WRAPPING, ids=[f"{k}={v}" for k, v in WRAPPING])
+def test_integer_keys_that_would_wrap_are_refused(key, value):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, {key: value})
+    msg = str(e.value)
+    assert msg.startswith(key) and "must be <=" in msg and "\n" not in msg, msg
+
+
+def test_integer_bounds_are_the_limits_themselves():
+    """The largest value that fits is taken (and carried into the settings unchanged)."""
+    from jaxusv.sim.scenario import settings
+    from jaxusv.validate import INT32_MAX
+
+    cfg = load_config(None, {"simulation.max_substeps": INT32_MAX, "simulation.seed": 2**63 - 1})
+    assert settings(cfg, record=False).max_substeps == INT32_MAX
+    with pytest.raises(ConfigError, match=r"^simulation\.t_final: the step counter t_final / dt = 2,147,483,648 is "
+                                          r"more than an int32 holds"):
+        load_config(None, {"simulation.t_final": 2**31 * 0.005, "simulation.record_every": 2**31 // 4096})
+    load_config(None, {"simulation.t_final": (2**31 - 1) * 0.005, "simulation.record_every": 1})
+
+
+def test_max_substeps_past_int32_is_refused_on_the_command_line(tmp_path, capsys):
+    """The sweep's case: 2**31 ran with 0 accepted steps and the ship still (rc 0); 2**32 + 5 ran as 5."""
+    for value in (2**31, 2**32 + 5):
+        out = tmp_path / f"x{value}"
+        code, err = _run(capsys, "simulate", "paper_waves", "--set", "simulation.t_final=0.5",
+                         "--set", "simulation.record_every=10", "--set", 'simulation.integrator="adaptive"',
+                         "--set", f"simulation.max_substeps={value}", "--out", str(out))
+        _assert_refused(code, err, f"simulation.max_substeps: must be <= 2147483647 (it is counted in an int32), "
+                                   f"got {value}")
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("argv,culprit", [
+    (["convergence", WAVES, "--seeds", str(2**31)], "--seeds: must be a whole number in [1, 2147483647]"),
+    (["montecarlo", WAVES, "--out", "o", "--coordinator", "h:1", "--num-processes", str(2**40), "--process-id", "0"],
+     "--num-processes: must lie in [1, 2147483647]"),
+    (["reproduce", "--out", "o", "--seed", str(2**63)], "--seed: must lie in [0, 9223372036854775807]"),
+    (["reproduce", "--out", "o", "--levels", "100"], "--levels: must lie in [1, 12]"),
+    (["reproduce", "--out", "o", "--seeds", str(2**31)], "--seeds: must lie in [2, 2147483646]"),
+    (["reproduce", "--out", "o", "--jobs", str(2**40)], "--jobs: must lie in [1, 256]"),
+])
+def test_integer_options_that_would_wrap_are_refused(tmp_path, capsys, monkeypatch, argv, culprit):
+    monkeypatch.chdir(tmp_path)
+    code, err = _run(capsys, *argv)
+    _assert_refused(code, err, culprit)
+    assert os.listdir(tmp_path) == []
+
+
+def test_convergence_estimates_its_memory_and_refuses(capsys, monkeypatch):
+    """--seeds 10**9 was killed by the OOM killer at 24 GB; it is refused before anything runs."""
+    from jaxusv.sim import convergence
+
+    def must_not_run(*a, **k):
+        raise AssertionError("the study started")
+
+    monkeypatch.setattr(convergence, "run_batch", must_not_run)
+    monkeypatch.setattr(convergence, "keys_for", must_not_run)
+    code, err = _run(capsys, "convergence", WAVES, "--seeds", "1000000000", "--levels", "2")
+    _assert_refused(code, err, "--seeds: 1,000,000,000 trajectories in one batch need ~")
+    assert "GiB, more than half of this machine's" in err
+
+
+def test_simulate_names_its_config_argument():
+    for bad in (42, 3.5, [1, 2], b"paper"):
+        with pytest.raises(ConfigError, match=r"^config: expected a Config, a TOML path"):
+            jaxusv.simulate(bad)
+
+
+# Monte Carlo chunk files ------------------------------------------------------
+
+MC_CHANGES = {"simulation.t_final": 1.0, "montecarlo.laws": ["nttc"], "montecarlo.record": 0,
+              "montecarlo.chunk_size": 8, "montecarlo.grid": {"beta": [[10.0, 10.0, 1000.0], [8.0, 8.0, 800.0]]}}
+MC_SMALL = os.path.join(SWEEPS, "mc_small.toml")
+
+
+@pytest.fixture(scope="module")
+def mc_run(tmp_path_factory):
+    """A 32-trajectory Monte Carlo in 4 chunk files, and its merged metrics."""
+    from jaxusv import montecarlo as mc
+
+    out = tmp_path_factory.mktemp("mc") / "run"
+    mc.run(load_config(MC_SMALL, MC_CHANGES), out)
+    io.release()
+    with np.load(out / "results.npz") as z:
+        merged = {k: z[k] for k in z.files}
+    return out, merged
+
+
+def _copy_run(mc_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(mc_run[0], out)
+    (out / io.LOCK).unlink(missing_ok=True)
+    return out
+
+
+def _assert_merged_equal(out, merged):
+    with np.load(out / "results.npz") as z:
+        assert sorted(z.files) == sorted(merged)
+        for k in merged:
+            if k.endswith("max_nu_re"):
+                np.testing.assert_allclose(z[k], merged[k], rtol=1e-14, err_msg=k)
+            elif k != "meta":
+                np.testing.assert_array_equal(z[k], merged[k], err_msg=k)
+
+
+def _flip_byte(path, member="rms_tau.npy"):
+    """Flip one bit in the middle of ``member``'s compressed bytes inside the npz (zip) file."""
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member)
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", data[info.header_offset + 26: info.header_offset + 30])
+    at = info.header_offset + 30 + name_len + extra_len + info.compress_size // 2
+    data[at] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def _rewrite_chunk(path, **changes):
+    """The chunk file with some arrays replaced, everything else (identity, checksum) kept."""
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    np.savez_compressed(path, **arrays)
+
+
+def _damage(kind, chunks):
+    a, b = chunks / "nttc-00000.npz", chunks / "nttc-00001.npz"
+    if kind == "swapped":
+        tmp = chunks / "swap"
+        a.rename(tmp), b.rename(a), tmp.rename(b)
+    elif kind == "flipped byte":
+        _flip_byte(b)
+    elif kind == "truncated":
+        b.write_bytes(b.read_bytes()[:200])
+    elif kind == "edited data":  # a valid zip whose arrays are not the ones its checksum covers
+        with np.load(b) as z:
+            _rewrite_chunk(b, rms_tau=z["rms_tau"] * 0.5)
+    elif kind == "other run":  # the same job's file from a run with another config
+        with np.load(b) as z:
+            _rewrite_chunk(b, fingerprint=np.array("0123456789abcdef"))
+    return [a, b] if kind == "swapped" else [b]
+
+
+DAMAGE = ["swapped", "flipped byte", "truncated", "edited data", "other run"]
+
+
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_a_bad_chunk_is_never_merged(mc_run, tmp_path, kind):
+    """Merging refuses it in one line naming the file (no BadZipFile traceback, nothing merged)."""
+    from jaxusv import montecarlo as mc
+
+    out = _copy_run(mc_run, tmp_path)
+    (out / "results.npz").unlink()
+    bad = _damage(kind, out / "chunks")
+    plan = mc.make_plan(mc.config_from_manifest(out))
+    with pytest.raises(io.OutputError) as e:
+        mc.merge(out, plan)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(str(bad[0])) and f"--resume {out}" in msg, msg
+    assert not (out / "results.npz").exists()
+
+
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_resume_recomputes_a_bad_chunk(mc_run, tmp_path, capsys, kind):
+    """The sweep's case: swapped rc-00000/rc-00001 resumed with rc 0 and four arrays wrong.
+    Every bad chunk is recomputed, and the merged results are those of the intact run."""
+    out = _copy_run(mc_run, tmp_path)
+    bad = _damage(kind, out / "chunks")
+    code, err = _run(capsys, "montecarlo", "--resume", str(out), "--quiet")
+    assert code == 0, err
+    _assert_merged_equal(out, mc_run[1])
+    assert json.loads((out / "summary.json").read_text())["timing"]["jobs_computed_here"] == len(bad)
+
+
+def test_rerun_into_an_interrupted_monte_carlo_suggests_resume(mc_run, tmp_path, capsys):
+    """After kill -9 the rerun said only --force; --resume is what keeps the chunks already computed."""
+    out = _copy_run(mc_run, tmp_path)
+    (out / "summary.json").unlink()
+    (out / io.LOCK).write_text("999999999")  # the lock of a process that no longer runs
+    code, err = _run(capsys, "montecarlo", MC_SMALL, "--out", str(out))
+    _assert_refused(code, err, f"--resume {out}")
+    assert "--force" in err and "unfinished Monte Carlo run" in err
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == [f"nttc-0000{i}.npz" for i in range(4)]
+
+
+# writes over special files ----------------------------------------------------
+
+def _special(tmp_path, kind):
+    path = tmp_path / kind
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "directory":
+        path.mkdir()
+    elif kind == "socket":
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(path))
+        s.close()
+    elif kind == "device":  # a character device like /dev/full (1, 7), made here (root) to be harmless
+        try:
+            os.mknod(path, 0o600 | stat.S_IFCHR, os.makedev(1, 7))
+        except PermissionError:
+            pytest.skip("creating a device node needs CAP_MKNOD")
+    return path
+
+
+def _mode(path):
+    return stat.S_IFMT(os.lstat(path).st_mode)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory", "socket", "device"])
+def test_atomic_writes_refuse_special_files(tmp_path, kind):
+    """--json /dev/full turned the device into a regular file; a FIFO was replaced the same way."""
+    path = _special(tmp_path, kind)
+    before = _mode(path)
+    for write in (lambda p: io.write_json(p, {"a": 1}), lambda p: io.write_npz(p, {"a": np.zeros(3)}),
+                  lambda p: io.write_text(p, "x")):
+        with pytest.raises(io.OutputError) as e:
+            write(path)
+        assert str(e.value).startswith(f"{path}: is a ") and "not a regular file" in str(e.value)
+        assert _mode(path) == before
+    assert sorted(os.listdir(tmp_path)) == [kind]  # no temporary file left either
+
+
+def test_atomic_writes_follow_symbolic_links(tmp_path):
+    """A link is kept and the file it points to replaced; a dangling link or one to a FIFO is refused."""
+    target = tmp_path / "target.json"
+    target.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    io.write_json(link, {"a": 1})
+    assert link.is_symlink() and json.loads(target.read_text()) == {"a": 1}
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(io.OutputError, match="dangling symbolic link"):
+        io.write_json(tmp_path / "dangling", {})
+    assert not (tmp_path / "nowhere").exists()
+    os.mkfifo(tmp_path / "fifo")
+    (tmp_path / "to-fifo").symlink_to(tmp_path / "fifo")
+    with pytest.raises(io.OutputError, match=r"is a FIFO \(named pipe\), not a regular file"):
+        io.write_json(tmp_path / "to-fifo", {})
+    assert stat.S_ISFIFO(os.lstat(tmp_path / "fifo").st_mode) and (tmp_path / "to-fifo").is_symlink()
+
+
+def test_json_option_refuses_a_fifo_before_running(tmp_path, capsys, monkeypatch):
+    from jaxusv.sim import convergence
+
+    fifo = _special(tmp_path, "fifo")
+    monkeypatch.setattr(convergence, "study", lambda *a, **k: pytest.fail("the study ran"))
+    code, err = _run(capsys, "convergence", WAVES, "--levels", "2", "--json", str(fifo))
+    _assert_refused(code, err, "is a FIFO (named pipe), not a regular file")
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
+
+
+def test_plot_refuses_an_out_that_is_not_a_directory(mc_run, tmp_path, capsys):
+    path = tmp_path / "file"
+    path.write_text("keep")
+    code, err = _run(capsys, "plot", str(mc_run[0]), "--out", str(path))
+    _assert_refused(code, err, "is a file, not a directory")
+    assert path.read_text() == "keep"
+
+
+# the command line's small faults ----------------------------------------------
+
+@pytest.mark.parametrize("content", [b"", b"garbage", b"\xff\xfe", b"-5", b"12 34"])
+def test_a_lock_file_without_a_pid_says_what_it_is(tmp_path, capsys, content):
+    """An empty or garbage lock blocked every run, --force included, as "another run is writing"."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / io.LOCK).write_bytes(content)
+    for force in ([], ["--force"]):
+        code, err = _run(capsys, "simulate", WAVES, "--out", str(out), *force)
+        _assert_refused(code, err, f"{io.LOCK} is a jaxusv lock file but holds")
+        assert f"remove it: rm {out / io.LOCK}" in err
+    (out / io.LOCK).unlink()
+    assert io.prepare_dir(out) == out
+    assert (out / io.LOCK).read_text() == str(os.getpid())
+    io.release()
+
+
+def test_empty_out_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for out in ("", "  "):
+        code, err = _run(capsys, "simulate", WAVES, "--out", out, *sum((["--set", f"{k}={v}"] for k, v in SHORT.items()), []))
+        _assert_refused(code, err, "--out: an empty path")
+    assert os.listdir(tmp_path) == []
+
+
+def test_plot_of_a_file_says_it_is_a_file(tmp_path, capsys):
+    path = tmp_path / "summary.json"
+    path.write_text("{}")
+    code, err = _run(capsys, "plot", str(path))
+    _assert_refused(code, err, f"{path}: is a file, not a run directory")
+
+
+def test_plot_of_a_simulate_directory_without_xarray(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "sim"
+    sets = sum((["--set", f"{k}={v}"] for k, v in SHORT.items()), [])
+    assert cli.main(["simulate", WAVES, "--out", str(out), "--quiet", *sets]) == 0
+    monkeypatch.setitem(sys.modules, "xarray", None)  # importing it raises ImportError
+    code, err = _run(capsys, "plot", str(out), "--quiet")
+    assert code == 0, err
+    for name in ("path", "errors", "inputs"):
+        assert (out / "plots" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_an_unwritable_compilation_cache_is_one_warning_line(tmp_path, capsys, monkeypatch):
+    import jax
+
+    old = jax.config.jax_compilation_cache_dir
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    monkeypatch.setenv(cli.CACHE_ENV, str(cache))
+    real = cli.tempfile.mkstemp
+
+    def read_only(*a, dir=None, **k):
+        if dir is not None and os.path.samefile(dir, cache):
+            raise PermissionError(errno.EROFS, "Read-only file system", str(dir))
+        return real(*a, dir=dir, **k)
+
+    monkeypatch.setattr(cli.tempfile, "mkstemp", read_only)
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        cli.use_compilation_cache()
+        assert jax.config.jax_compilation_cache_dir is None  # runs uncached
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"jaxusv: warning: compilation cache {cache} is not writable "
+                                                   "(read-only file system)"), err
+
+
+def test_reproduce_rewrite_refuses_a_damaged_cache_and_ignored_options(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    for data in (b"", b"\x80\x04garbage", b"not a pickle", pickle.dumps([1, 2])):
+        (runs / "tasks.pkl").write_bytes(data)
+        code, err = _run(capsys, "reproduce", "--out", str(tmp_path), "--rewrite")
+        _assert_refused(code, err, str(runs / "tasks.pkl"))
+    code, err = _run(capsys, "reproduce", "--out", str(tmp_path), "--rewrite", "--seeds", "5")
+    _assert_refused(code, err, "--rewrite: redraws the reports")
 
 
 # ---------------------------------------------------------------------------

@@ -9,6 +9,7 @@ barrier) and merges once every chunk file is there.
 from __future__ import annotations
 
 from ..config import ConfigError
+from ..validate import INT32_MAX
 
 #: Generous: a process that finished its share waits at shutdown for the slowest one.
 SHUTDOWN_TIMEOUT_S = 7 * 24 * 3600
@@ -28,8 +29,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     if not auto and not all(given):
         raise ConfigError("--coordinator, --num-processes and --process-id go together "
                           "(or use --distributed to auto-detect the cluster)")
-    if num_processes is not None and num_processes < 1:
-        raise ConfigError(f"--num-processes: must be >= 1, got {num_processes}")
+    if num_processes is not None and not 1 <= num_processes <= INT32_MAX:
+        raise ConfigError(f"--num-processes: must lie in [1, {INT32_MAX}], got {num_processes}")
     if process_id is not None and not 0 <= process_id < (num_processes or 1):
         raise ConfigError(f"--process-id: must lie in [0, {num_processes}), got {process_id}")
     if coordinator is not None:

@@ -165,7 +165,7 @@ def plot_dir(path, out=None, fmt: str = "png") -> list:
         raise io.OutputError(f"{path}: not a merged Monte Carlo run directory (no results.npz / summary.json)")
     figs = figures(load(path))
     out = Path(out) if out else path / "plots"
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.make_dir(out)
     return [save(fig, out / name, fmt) for name, fig in figs.items()]
 
 

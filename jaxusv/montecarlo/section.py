@@ -12,6 +12,7 @@ from .. import config as config_mod
 from ..config import Config, ConfigError, Controller, check_number
 from ..model import vessel as vs
 from ..model.control import Gains
+from ..validate import INT32_MAX, INT64_MAX
 
 #: [controller] keys a gain set may vary: the law (it groups the sets by law) and every gain.
 GAIN_KEYS = ("law",) + Gains._fields
@@ -21,8 +22,8 @@ LAWS = next(f for f in dataclasses.fields(Controller) if f.name == "law").metada
 PERTURBATION_STREAM = 2**31 - 1
 
 
-def _int(where, value, minimum=0):
-    v = check_number(where, value, int, {})
+def _int(where, value, minimum=0, maximum=INT64_MAX):
+    v = check_number(where, value, int, {"maximum": maximum})
     if v < minimum:
         raise ConfigError(f"{where}: must be >= {minimum}, got {value!r}", key=where)
     return v
@@ -97,9 +98,7 @@ class MonteCarlo:
         for key, value in raw.items():
             where = f"{name}.{key}"
             if key == "seeds":
-                v[key] = _int(where, value, 1)
-                if v[key] > PERTURBATION_STREAM - 1:
-                    raise ConfigError(f"{where}: at most {PERTURBATION_STREAM - 1}, got {value!r}", key=where)
+                v[key] = _int(where, value, 1, PERTURBATION_STREAM - 1)  # seed indices lie below the stream
             elif key == "seed":
                 v[key] = _int(where, value, 0)
                 if v[key] >= 2**63:
@@ -115,10 +114,10 @@ class MonteCarlo:
                 if len(set(laws)) != len(laws):
                     raise ConfigError(f"{where}: a law is listed twice: {laws!r}", key=where)
                 v[key] = tuple(laws)
-            elif key in ("perturbations", "chunk_size", "lane"):
-                v[key] = _int(where, value, 1)
+            elif key in ("perturbations", "chunk_size", "lane"):  # indices and sizes of int32 arrays
+                v[key] = _int(where, value, 1, INT32_MAX)
             elif key == "record":
-                v[key] = _int(where, value, 0)
+                v[key] = _int(where, value, 0, INT32_MAX)
             elif key == "spread":
                 levels = value if isinstance(value, list) else [value]
                 if not levels:

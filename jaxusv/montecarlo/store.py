@@ -1,10 +1,17 @@
 """The run directory: manifest (run.json), one file per job under chunks/, and the
-merge into results.npz, trajectories_<law>.npz and summary.json."""
+merge into results.npz, trajectories_<law>.npz and summary.json.
+
+A chunk file carries its own identity -- the run's fingerprint, the law, the job kind and
+number, the index range ``[start, stop)`` -- and a SHA-256 checksum of that identity and of
+every array it holds.  A chunk is used only when all of them match the job it stands for:
+resuming recomputes one that does not (torn, truncated, a flipped byte, another job's file
+put in its place), and the merge refuses it with one line naming the file.
+"""
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
-import zipfile
 from pathlib import Path
 from typing import Optional
 
@@ -55,18 +62,58 @@ def config_from_manifest(out: Path) -> Config:
     return config_mod.load_config(read_manifest(out)["raw_config"])
 
 
-def _chunk_ok(path: Path, fp: str) -> bool:
-    try:
-        with np.load(path) as z:
-            return str(z["fingerprint"]) == fp
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # missing, torn or garbage
-        return False
+#: Entries of a chunk file besides its arrays: the identity the checksum covers, then bookkeeping.
+IDENTITY = ("fingerprint", "law", "kind", "number", "start", "stop")
+BOOKKEEPING = ("wall_s", "n_devices", "checksum")
+
+
+def _identity(plan: Plan, job: Job) -> dict:
+    return {"fingerprint": plan.fingerprint, "law": job.law, "kind": job.kind, "number": job.number,
+            "start": job.start, "stop": job.stop}
+
+
+def checksum(identity: dict, arrays: dict) -> str:
+    """SHA-256 of a chunk's identity and of each array (name, dtype, shape and bytes)."""
+    h = hashlib.sha256(json.dumps(identity, sort_keys=True).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"\0{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def write_chunk(out: Path, plan: Plan, job: Job, arrays: dict, wall_s: float, n_devices: int):
-    extra = {"fingerprint": np.array(plan.fingerprint), "start": job.start, "stop": job.stop,
-             "wall_s": wall_s, "n_devices": n_devices}
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    ident = _identity(plan, job)
+    extra = {**{k: np.array(v) for k, v in ident.items()}, "wall_s": wall_s, "n_devices": n_devices,
+             "checksum": np.array(checksum(ident, arrays))}
     io.write_npz(out / CHUNKS / job.name, {**arrays, **extra})
+
+
+def read_chunk(out: Path, plan: Plan, job: Job):
+    """(arrays, wall_s) of ``job``'s chunk file, or (None, why) when it is missing, unreadable,
+    another job's or run's file, or its checksum does not match its content."""
+    path = Path(out) / CHUNKS / job.name
+    if not path.is_file():
+        return None, "missing"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # torn, truncated or garbage bytes: zip, zlib and format errors alike
+        return None, f"unreadable ({type(e).__name__})"
+    try:
+        found = {k: data.pop(k).item() for k in IDENTITY}
+        stored, wall = str(data.pop("checksum")), float(data.pop("wall_s"))
+        data.pop("n_devices")
+    except (KeyError, ValueError, TypeError):
+        return None, "not a chunk file of this version (no identity or checksum)"
+    want = _identity(plan, job)
+    wrong = [k for k in IDENTITY if found[k] != want[k]]
+    if wrong:
+        return None, f"holds {', '.join(f'{k} {found[k]!r}' for k in wrong)}, not {job.name}'s"
+    if checksum(found, data) != stored:
+        return None, "its content does not match its checksum (damaged)"
+    return data, wall
 
 
 #: What a run and ``jaxusv plot`` write in a run directory besides the manifest and chunks/.
@@ -85,6 +132,10 @@ def prepare(out, plan: Plan, resume: bool = False, force: bool = False) -> Path:
         _remove(out.glob(".*.tmp"), (out / CHUNKS).glob(".*.tmp"))
         (out / CHUNKS).mkdir(exist_ok=True)
         return out
+    if not force and (out / MANIFEST).is_file() and not io.live_writer(out):
+        state = "a merged" if (out / "summary.json").exists() else "an unfinished"
+        raise io.OutputError(f"--out {out}: holds {state} Monte Carlo run ({MANIFEST}); finish or re-merge it with "
+                             f"--resume {out} (computes only its missing chunks), or start over with --force")
     io.prepare_dir(out, force)
     if force:
         _remove(*(out.glob(pattern) for pattern in MERGED), [out / MANIFEST, out / CHUNKS], out.glob(".*.tmp"))
@@ -102,32 +153,42 @@ def _remove(*groups) -> None:
 
 
 def missing(out, plan: Plan, jobs=None) -> list:
-    out = Path(out)
-    return [j for j in (plan.jobs() if jobs is None else jobs) if not _chunk_ok(out / CHUNKS / j.name, plan.fingerprint)]
+    """The jobs whose chunk file is missing or fails :func:`read_chunk`'s checks (to compute)."""
+    return [j for j in (plan.jobs() if jobs is None else jobs) if read_chunk(out, plan, j)[0] is None]
 
 
-def _load_law(out: Path, plan: Plan, lp: LawPlan):
-    parts, wall = [], 0.0
-    for a, b in lp.chunks:
-        job = next(j for j in plan.jobs() if j.law == lp.law and j.kind == "chunk" and j.start == a)
-        with np.load(out / CHUNKS / job.name) as z:
-            parts.append({k: z[k] for k in Metrics._fields})
-            wall += float(z["wall_s"])
+def _load_all(out: Path, plan: Plan) -> dict:
+    """{job: (arrays, wall_s)} of every job, each chunk verified; refuses the first bad one."""
+    loaded, bad = {}, []
+    for job in plan.jobs():
+        arrays, why = read_chunk(out, plan, job)
+        if arrays is None:
+            bad.append((job, why))
+        else:
+            loaded[job] = (arrays, why)
+    if bad:
+        job, why = bad[0]
+        raise io.OutputError(f"{out / CHUNKS / job.name}: {why}; {len(bad)} chunk(s) cannot be merged, nothing was "
+                             f"merged: rerun with --resume {out} to recompute them")
+    return loaded
+
+
+def _law_metrics(plan: Plan, lp: LawPlan, loaded: dict):
+    jobs = sorted((j for j in plan.jobs() if j.law == lp.law and j.kind == "chunk"), key=lambda j: j.start)
+    parts = [loaded[j][0] for j in jobs]
     metrics = {k: np.concatenate([p[k] for p in parts]).reshape(*lp.shape, *parts[0][k].shape[1:])
                for k in Metrics._fields}
-    return metrics, wall
+    return metrics, sum(loaded[j][1] for j in jobs)
 
 
 def merge(out, plan: Plan, timing: Optional[dict] = None) -> "MonteCarloResult":
-    """Assemble the chunk files into results.npz, trajectories_<law>.npz and summary.json."""
+    """Assemble the chunk files into results.npz, trajectories_<law>.npz and summary.json;
+    a chunk that fails its identity or checksum is refused, never merged."""
     out = Path(out)
-    lost = missing(out, plan)
-    if lost:
-        raise io.OutputError(f"{out}: {len(lost)} chunk(s) missing or unreadable (first: {lost[0].name}); "
-                             f"rerun with --resume {out}")
+    loaded = _load_all(out, plan)
     metrics, compute_s = {}, 0.0
     for lp in plan.laws:
-        metrics[lp.law], w = _load_law(out, plan, lp)
+        metrics[lp.law], w = _law_metrics(plan, lp, loaded)
         compute_s += w
     steps = sum(lp.n * lp.settings.n_steps for lp in plan.laws)
     timing = dict(timing or {})
@@ -143,8 +204,8 @@ def merge(out, plan: Plan, timing: Optional[dict] = None) -> "MonteCarloResult":
     arrays = {f"{law}.{k}": v for law, m in metrics.items() for k, v in m.items()}
     io.write_npz(out / "results.npz", {**arrays, "meta": np.array(json.dumps(meta))})
     for lp in plan.laws if plan.n_record else ():
-        with np.load(out / CHUNKS / Job(lp.law, "record", 0, 0, plan.n_record).name) as z:
-            rec = {k: z[f"record.{k}"] for k in RECORD_FIELDS}
+        z = loaded[Job(lp.law, "record", 0, 0, plan.n_record)][0]
+        rec = {k: z[f"record.{k}"] for k in RECORD_FIELDS}
         idx = np.arange(plan.n_record)
         io.write_npz(out / f"trajectories_{lp.law}.npz",
                      {**rec, "index": idx, "index_axes": np.stack(np.unravel_index(idx, lp.shape), axis=1)})

@@ -95,7 +95,7 @@ def make_figures(calm: dict, waves: dict, out: Path, dpi: int = 110, only=None) 
                                                             "Adaptive estimates θ̂ (calm), true values dotted" + cm),
     }
     written = []
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.make_dir(out)
     for name, make in figs.items():
         if only is not None and name not in only:
             continue

@@ -5,9 +5,17 @@ import dataclasses
 from pathlib import Path
 
 from .. import commands
+from ..cli import MAX_LEVELS
 from ..config import ConfigError
+from ..montecarlo.section import PERTURBATION_STREAM
+from ..validate import INT64_MAX
 from .report import rewrite, run
 from .scenarios import CACHE, FULL, QUICK
+
+
+#: Wave seeds of one Monte Carlo (montecarlo.seeds' bound) and worker threads.
+MC_SEEDS_MAX = PERTURBATION_STREAM - 1
+MAX_JOBS = 256
 
 
 def _arguments(p, common) -> None:
@@ -37,14 +45,22 @@ def _arguments(p, common) -> None:
 def cmd_reproduce(args) -> int:
     size = QUICK if args.quick else FULL
     changes = {}
-    for name, attr, low in (("--seeds", "seeds", 2), ("--converged-seeds", "converged_seeds", 2),
-                            ("--sensitivity-seeds", "sensitivity_seeds", 2),
-                            ("--levels", "levels", 1), ("--jobs", "jobs", 1)):
+    for name, attr, low, high in (("--seeds", "seeds", 2, MC_SEEDS_MAX), ("--converged-seeds", "converged_seeds", 2, MC_SEEDS_MAX),
+                                  ("--sensitivity-seeds", "sensitivity_seeds", 2, MC_SEEDS_MAX),
+                                  ("--levels", "levels", 1, MAX_LEVELS), ("--jobs", "jobs", 1, MAX_JOBS),
+                                  ("--seed", "seed", 0, INT64_MAX)):
         v = getattr(args, attr)
-        if v is not None and v < low:
-            raise ConfigError(f"{name}: must be >= {low}, got {v}", key=name)
-    if args.seed < 0:
-        raise ConfigError(f"--seed: must be >= 0, got {args.seed}", key="--seed")
+        if v is not None and not low <= v <= high:
+            raise ConfigError(f"{name}: must lie in [{low}, {high}], got {v}", key=name)
+    if args.rewrite:
+        given = [name for name, attr in (("--quick", "quick"), ("--seeds", "seeds"), ("--converged-seeds", "converged_seeds"),
+                                         ("--sensitivity-seeds", "sensitivity_seeds"), ("--levels", "levels"),
+                                         ("--jobs", "jobs")) if getattr(args, attr) not in (None, False)]
+        if given or args.seed != 0 or args.force:
+            flags = given + (["--seed"] if args.seed != 0 else []) + (["--force"] if args.force else [])
+            raise ConfigError(f"--rewrite: redraws the reports of the runs already in --out with their own sizes and "
+                              f"seed; {', '.join(flags)} would not apply (rerun without --rewrite to change them)",
+                              key="--rewrite")
     if args.seeds is not None:
         changes["mc_seeds"] = args.seeds
     if args.converged_seeds is not None:

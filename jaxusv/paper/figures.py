@@ -19,6 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 from matplotlib.ticker import SymmetricalLogLocator
 
+from .. import io
 from .series import Series, centre_jumps, region_edges, runs_of as _runs, series
 
 __all__ = ["Series", "series", "centre_jumps", "region_edges", "trajectory_zooms", "trajectory_snapshots", "yaw",
@@ -355,5 +356,5 @@ def estimates(runs, theta_true=None, title: Optional[str] = None) -> Figure:
 
 
 def save(fig: Figure, path, dpi: int = 110) -> None:
-    """Write ``fig`` as PNG (rendered by Agg, without pyplot)."""
-    fig.savefig(path, dpi=dpi)
+    """Write ``fig`` as PNG (rendered by Agg, without pyplot), atomically (:func:`jaxusv.io.atomic_write`)."""
+    io.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))

@@ -27,8 +27,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
     """Run everything into directory ``out`` and return the summary (also in reproduce.json)."""
     t_start = time.perf_counter()
     out = io.prepare_dir(out, force)
-    runs = out / "runs"
-    runs.mkdir(exist_ok=True)
+    runs = io.make_dir(out / "runs")
     jobs = jobs or min(2, os.cpu_count() or 1)
     log(f"jaxusv reproduce ({size.name}): calm {size.calm_t_final:g} s, waves {size.waves_t_final:g} s, "
         f"{size.mc_seeds} Monte Carlo seeds ({size.converged_seeds} converged), {size.sensitivity_seeds} sensitivity "
@@ -45,8 +44,7 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
             tasks[f"study {law} {mode}"] = (lambda l=law, m=mode: study_task(l, m, size, seed))
     r = run_tasks(tasks, jobs, log)
     t_compute = time.perf_counter() - t_start
-    with open(runs / CACHE, "wb") as f:
-        pickle.dump({"size": size, "seed": seed, "results": r}, f)
+    io.atomic_write(runs / CACHE, lambda f: pickle.dump({"size": size, "seed": seed, "results": r}, f))
     return write_reports(out, r, size, seed, jobs=jobs, log=log, gallery=gallery,
                          timing={"compute_time_s": t_compute, "t_start": t_start})
 
@@ -54,11 +52,19 @@ def run(out, size: Size = FULL, *, seed: int = 0, jobs: Optional[int] = None, fo
 def rewrite(out, log: Callable = print, gallery: Optional[Path] = None) -> dict:
     """Regenerate figures and reports from ``out/runs/tasks.pkl`` (no simulation)."""
     out = Path(out)
+    path = out / "runs" / CACHE
     try:
-        with open(out / "runs" / CACHE, "rb") as f:
+        with open(path, "rb") as f:
             cache = pickle.load(f)
     except FileNotFoundError:
         raise io.OutputError(f"{out}: no runs/{CACHE}; run `jaxusv reproduce --out {out}` first") from None
+    except Exception as e:  # truncated, damaged or not a pickle at all
+        raise io.OutputError(f"{path}: unreadable ({type(e).__name__}); run `jaxusv reproduce --out {out} --force` "
+                             "again") from None
+    if not (isinstance(cache, dict) and {"size", "seed", "results"} <= set(cache)
+            and isinstance(cache["results"], dict) and isinstance(cache["size"], Size)):
+        raise io.OutputError(f"{path}: not the task cache of jaxusv reproduce; run `jaxusv reproduce --out {out} "
+                             "--force` again")
     if not all(f"montecarlo {mode}" in cache["results"] for mode in MODES):
         raise io.OutputError(f"{out}: runs/{CACHE} predates the integration modes {', '.join(MODES)}; "
                              f"run `jaxusv reproduce --out {out} --force` again")
@@ -87,8 +93,7 @@ def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[i
 
     for name, group in (("calm", calm), ("waves", waves)):
         for law in LAWS:
-            d = runs / f"{name}_{law}"
-            d.mkdir(exist_ok=True)
+            d = io.make_dir(runs / f"{name}_{law}")
             io.write_run(d, group[law]["result"], {"convergence": group[law]["status"]})
     log("writing figures")
     figures = make_figures(calm, waves, figdir)
@@ -96,20 +101,20 @@ def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[i
         if mc.get("dir"):
             figures += mc_plots.plot_dir(mc["dir"], figdir / f"mc_{mode}")
     if gallery is not None:
-        Path(gallery).mkdir(parents=True, exist_ok=True)
+        io.make_dir(gallery)
         make_figures(calm, waves, Path(gallery), dpi=70, only=GALLERY)
 
     cfg_w, cfg_c = scenario("waves", size=size, seed=seed), scenario("calm", size=size, seed=seed)
     t2 = table2(studies, mcs, waves, size)
     io.write_json(out / "table2.json", t2)
-    (out / "table2.md").write_text(table2_md(t2, cfg_w))
+    io.write_text(out / "table2.md", table2_md(t2, cfg_w))
     sj = sensitivity(calm, sens)
     io.write_json(out / "sensitivity.json", {"alternatives": [dataclasses.asdict(a) for a in alternatives(cfg_w)], **sj})
-    (out / "sensitivity.md").write_text(sensitivity_md(sj, size, cfg_w, cfg_c))
+    io.write_text(out / "sensitivity.md", sensitivity_md(sj, size, cfg_w, cfg_c))
     cl = build_claims(calm, waves, t2)
     mech = mechanisms(calm, waves, sj, cfg_w)
     io.write_json(out / "claims.json", {"claims": cl, "mechanisms": mech})
-    (out / "claims.md").write_text(claims_md(cl, mech, size, cfg_c, t2))
+    io.write_text(out / "claims.md", claims_md(cl, mech, size, cfg_c, t2))
 
     summary = {"kind": "reproduce", "size": dataclasses.asdict(size), "seed": seed, "jobs": jobs,
                "wall_time_s": time.perf_counter() - t_start, **timing,
@@ -118,7 +123,7 @@ def write_reports(out: Path, r: dict, size: Size, seed: int, *, jobs: Optional[i
                "figures": [str(p.relative_to(out)) for p in figures],
                "provenance": io.provenance([seed])}
     io.write_json(out / "reproduce.json", summary)
-    (out / "README.md").write_text(_index_md(summary, figures, out))
+    io.write_text(out / "README.md", _index_md(summary, figures, out))
     log(f"done in {summary['wall_time_s']:.0f} s: {out / 'table2.md'}, {out / 'claims.md'}, "
         f"{out / 'sensitivity.md'}, {len(figures)} figures")
     return summary

@@ -24,8 +24,9 @@ from .. import stats
 from ..config import Config, ConfigError
 from ..model import stability
 from .batch import keys_for, run_batch, shared_axes
-from .rollout import Settings, integration
-from .scenario import params, settings
+from ..validate import INT32_MAX
+from .rollout import Settings, carry_bytes, integration
+from .scenario import MEMORY_FRACTION, params, physical_memory, settings
 from .simulate import run_one, trajectory_key
 
 QUANTITIES = ("final_eta", "final_delta_eta", "rms_tau", "max_abs_tau", "tau_total_variation",
@@ -124,6 +125,23 @@ def _paired_change(a: dict, b: dict) -> dict:
 R15_DTS = (5e-3, 1e-3, 1e-4, 1e-5, 5e-6, 2.5e-6)
 
 
+#: Bytes a vmapped batch holds per trajectory, in units of its scan carry: the carry in and
+#: out of the loop and the step's temporaries.
+CARRY_COPIES = 3
+
+
+def check_batch_size(s: Settings, seeds: int, where: str = "--seeds") -> int:
+    """Bytes one level of a ``seeds``-trajectory study holds at once (its scan carries and per-seed
+    metrics); refuse, before anything compiles, a study that cannot fit in memory."""
+    n = seeds * (CARRY_COPIES * carry_bytes(s) + 64 * 8)
+    ram = physical_memory()
+    if ram and n > MEMORY_FRACTION * ram:
+        raise ConfigError(f"{where}: {seeds:,} trajectories in one batch need ~{n / 2**30:.3g} GiB, more than half "
+                          f"of this machine's {ram / 2**30:.3g} GiB; use fewer seeds "
+                          f"(at most ~{int(MEMORY_FRACTION * ram / (n / seeds)):,})", key=where)
+    return n
+
+
 def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Sequence[float]] = None,
           adaptive: Optional[bool] = None, seeds: int = 1) -> dict:
     """{'levels': [{label, dt, integrator, status, metrics...}], 'changes': [...], 'adaptive': row or None}.
@@ -134,18 +152,22 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
     error-controlled run with the config's tolerances; each fixed level then carries its
     relative difference from it (``rel_to_adaptive``).  ``seeds`` > 1: Monte Carlo means over
     wave seeds 0..seeds-1 with 95 % CIs, and paired changes between levels (module doc)."""
-    if not (isinstance(seeds, int) and seeds >= 1):
-        raise ConfigError(f"--seeds: must be a whole number >= 1, got {seeds!r}", key="--seeds")
+    if isinstance(seeds, bool) or not (isinstance(seeds, int) and 1 <= seeds <= INT32_MAX):
+        raise ConfigError(f"--seeds: must be a whole number in [1, {INT32_MAX}], got {seeds!r}", key="--seeds")
     dt0 = cfg.simulation.dt
     dts = [dt0 / 2**j for j in range(levels)] if dts is None else list(dts)
-    rows = []
-    for dt in dts:
+    plan = []
+    for dt in dts:  # every level validated and sized before the first one runs
         hold = dt0 / dt
         if abs(hold - round(hold)) > 1e-9 * hold or round(hold) < 1:
             raise ConfigError(f"convergence: step {dt:g} s must divide simulation.dt = {dt0:g} s", key="simulation.dt")
         c = cfg.updated({"simulation.dt": dt, "simulation.integrator": "rk4",
                          "simulation.record_every": cfg.simulation.record_every * int(round(hold))})
         s = dataclasses.replace(settings(c, record=False, wave_hold=int(round(hold))), **integration(c))
+        check_batch_size(s, seeds)
+        plan.append((dt, s, c))
+    rows = []
+    for dt, s, c in plan:
         rows.append(_row(s, c, f"rk4 dt={dt:.6g}", seeds))
         if progress:
             print(f"  dt = {dt:.6g} s done", flush=True)
@@ -155,6 +177,7 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
     if adaptive and cfg.controller.sampling == "continuous":
         c = cfg.updated({"simulation.integrator": "adaptive"})
         s = dataclasses.replace(settings(c, record=False), **integration(c))
+        check_batch_size(s, seeds)
         ref = _row(s, c, f"adaptive {s.pair} rtol={s.rtol:g} atol={s.atol:g}", seeds)
         if seeds == 1:  # (over seeds, the paired changes below compare with it)
             for row in rows:
