@@ -397,6 +397,17 @@ def test_max_substeps_past_int32_is_refused_on_the_command_line(tmp_path, capsys
     (["reproduce", "--out", "o", "--jobs", str(2**40)], "--jobs: must lie in [1, 256]"),
 ])
 def test_integer_options_that_would_wrap_are_refused(tmp_path, capsys, monkeypatch, argv, culprit):
+    import jax
+
+    from jaxusv.paper import cli as paper_cli
+    from jaxusv.sim import convergence
+
+    def must_not_run(*a, **k):
+        raise AssertionError("the command started its work")
+
+    for owner, name in ((convergence, "_row"), (paper_cli, "run"), (paper_cli, "rewrite"),
+                        (jax.distributed, "initialize")):
+        monkeypatch.setattr(owner, name, must_not_run)
     monkeypatch.chdir(tmp_path)
     code, err = _run(capsys, *argv)
     _assert_refused(code, err, culprit)
@@ -410,8 +421,7 @@ def test_convergence_estimates_its_memory_and_refuses(capsys, monkeypatch):
     def must_not_run(*a, **k):
         raise AssertionError("the study started")
 
-    monkeypatch.setattr(convergence, "run_batch", must_not_run)
-    monkeypatch.setattr(convergence, "keys_for", must_not_run)
+    monkeypatch.setattr(convergence, "_row", must_not_run)
     code, err = _run(capsys, "convergence", WAVES, "--seeds", "1000000000", "--levels", "2")
     _assert_refused(code, err, "--seeds: 1,000,000,000 trajectories in one batch need ~")
     assert "GiB, more than half of this machine's" in err
