@@ -56,7 +56,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--adaptive", action="store_true", help="add the adaptive (error-controlled) run as the reference")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="Monte Carlo over wave seeds 0..N-1 at every level: means with 95 %% CIs and paired changes")
-    p.add_argument("--json", metavar="FILE", help="also write the study as JSON")
+    p.add_argument("--json", metavar="FILE", help="also write the study as JSON (a regular file, replaced atomically; "
+                   "through a symbolic link, the file it points to)")
 
     from . import commands
 

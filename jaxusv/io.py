@@ -29,6 +29,8 @@ import numpy as np
 
 #: Present in an output directory while a run writes to it; holds the writer's pid.
 LOCK = ".jaxusv.lock"
+#: Files of a run that ``--resume`` continues (a Monte Carlo manifest, a tuning checkpoint).
+RESUMABLE = ("run.json", "checkpoint.npz")
 
 
 class OutputError(RuntimeError):
@@ -150,7 +152,9 @@ def prepare_dir(path, force: bool = False) -> Path:
         if pid is None or not lock.is_file():
             raise _bad_lock(path, lock, text if lock.is_file() else "no file")
     if path.exists() and not force and any(p.name != LOCK for p in path.iterdir()):
-        raise OutputError(f"--out {path}: directory is not empty (use --force to overwrite)")
+        resumable = next((name for name in RESUMABLE if (path / name).is_file()), None)
+        hint = f", or --resume {path} to continue the run it holds ({resumable})" if resumable else ""
+        raise OutputError(f"--out {path}: directory is not empty (use --force to overwrite{hint})")
     if _mine(lock):  # claimed earlier by this process: the claim holds
         return path
     created = not path.exists()

@@ -348,7 +348,7 @@ WRAPPING = [
     ("simulation.max_substeps", 2**31), ("simulation.max_substeps", 2**32 + 5),
     ("simulation.record_every", 2**31), ("simulation.seed", 2**63), ("simulation.seed", 2**64 + 3),
     ("montecarlo.seeds", 2**31), ("montecarlo.seed", 2**64), ("montecarlo.perturbations", 2**31),
-    ("montecarlo.chunk_size", 2**31), ("montecarlo.lane", 2**32), ("montecarlo.record", 2**31),
+    ("montecarlo.chunk_size", 2**31), ("montecarlo.lane", 2**64), ("montecarlo.record", 2**31),
     ("tuning.seed", 2**64), ("tuning.iterations", 2**64), ("tuning.seeds_per_iteration", 2**63),
     ("tuning.es_directions", 2**64), ("tuning.checkpoint_every", 2**70), ("tuning.eval_trajectories", 2**64),
 ]
@@ -547,6 +547,15 @@ def test_rerun_into_an_interrupted_monte_carlo_suggests_resume(mc_run, tmp_path,
     _assert_refused(code, err, f"--resume {out}")
     assert "--force" in err and "unfinished Monte Carlo run" in err
     assert sorted(p.name for p in (out / "chunks").iterdir()) == [f"nttc-0000{i}.npz" for i in range(4)]
+
+
+def test_rerun_into_an_interrupted_tuning_suggests_resume(tmp_path):
+    out = tmp_path / "tune"
+    out.mkdir()
+    (out / "checkpoint.npz").write_bytes(b"a checkpoint")
+    with pytest.raises(io.OutputError, match=rf"use --force to overwrite, or --resume {out} to continue the run it "
+                                             r"holds \(checkpoint\.npz\)"):
+        io.prepare_dir(out)
 
 
 # writes over special files ----------------------------------------------------

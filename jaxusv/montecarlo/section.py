@@ -114,8 +114,10 @@ class MonteCarlo:
                 if len(set(laws)) != len(laws):
                     raise ConfigError(f"{where}: a law is listed twice: {laws!r}", key=where)
                 v[key] = tuple(laws)
-            elif key in ("perturbations", "chunk_size", "lane"):  # indices and sizes of int32 arrays
+            elif key in ("perturbations", "chunk_size"):  # indices of int32 arrays
                 v[key] = _int(where, value, 1, INT32_MAX)
+            elif key == "lane":  # bounded far below an int32 by the block's memory (plan.MAX_BLOCK_BYTES)
+                v[key] = _int(where, value, 1)
             elif key == "record":
                 v[key] = _int(where, value, 0, INT32_MAX)
             elif key == "spread":
