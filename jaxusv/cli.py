@@ -105,14 +105,14 @@ def cmd_convergence(args) -> int:
             raise ConfigError(f"--dt: must be a finite step > 0 s, got {dt!r}", key="--dt")
     if args.r15 and args.dt:
         raise ConfigError("--dt: --r15 sets the steps itself; give one of --r15 or --dt", key="--dt")
-    if args.json:
-        io.write_target(args.json)  # a FIFO, a device or a directory is refused before the study runs
+    if args.json is not None:
+        io.write_target(args.json)  # a FIFO, a device, a directory or "" is refused before the study runs
     cfg = _load(args)
     dts = R15_DTS if args.r15 else args.dt
     result = study(cfg, levels=args.levels, progress=not args.quiet, dts=dts,
                    adaptive=True if (args.r15 or args.adaptive) else None, seeds=args.seeds)
     print(format_study(result))
-    if args.json:
+    if args.json is not None:
         write_json(args.json, result)
     return 0
 

@@ -615,7 +615,8 @@ def test_atomic_writes_follow_symbolic_links(tmp_path):
     assert stat.S_ISFIFO(os.lstat(tmp_path / "fifo").st_mode) and (tmp_path / "to-fifo").is_symlink()
 
 
-def test_json_option_refuses_a_fifo_before_running(tmp_path, capsys, monkeypatch):
+def test_json_option_refuses_a_fifo_or_nothing_before_running(tmp_path, capsys, monkeypatch):
+    """--json FIFO was replaced after the study; --json '' ran the study and wrote nothing."""
     from jaxusv.sim import convergence
 
     fifo = _special(tmp_path, "fifo")
@@ -623,6 +624,8 @@ def test_json_option_refuses_a_fifo_before_running(tmp_path, capsys, monkeypatch
     code, err = _run(capsys, "convergence", WAVES, "--levels", "2", "--json", str(fifo))
     _assert_refused(code, err, "is a FIFO (named pipe), not a regular file")
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
+    code, err = _run(capsys, "convergence", WAVES, "--levels", "2", "--json", "")
+    _assert_refused(code, err, "an empty file name")
 
 
 def test_plot_refuses_an_out_that_is_not_a_directory(mc_run, tmp_path, capsys):

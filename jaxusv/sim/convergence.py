@@ -24,7 +24,7 @@ from .. import stats
 from ..config import Config, ConfigError
 from ..model import stability
 from .batch import keys_for, run_batch, shared_axes
-from ..validate import INT32_MAX
+from ..validate import INT32_MAX, check_count
 from .rollout import Settings, carry_bytes, integration
 from .scenario import MEMORY_FRACTION, params, physical_memory, settings
 from .simulate import run_one, trajectory_key
@@ -161,6 +161,8 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
         hold = dt0 / dt
         if abs(hold - round(hold)) > 1e-9 * hold or round(hold) < 1:
             raise ConfigError(f"convergence: step {dt:g} s must divide simulation.dt = {dt0:g} s", key="simulation.dt")
+        check_count("--dt", int(round(hold)) * int(round(cfg.simulation.t_final / dt0)),
+                    what=f"the steps of {dt:g} s over t_final = {cfg.simulation.t_final:g} s")
         c = cfg.updated({"simulation.dt": dt, "simulation.integrator": "rk4",
                          "simulation.record_every": cfg.simulation.record_every * int(round(hold))})
         s = dataclasses.replace(settings(c, record=False, wave_hold=int(round(hold))), **integration(c))
