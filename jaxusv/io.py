@@ -54,7 +54,7 @@ def _pid_alive(pid: int) -> bool:
 def _lock_pid(lock: Path):
     """(pid, text) of a lock file: pid None when the file holds no process id (empty, garbage)."""
     try:
-        text = lock.read_bytes()[:64].decode("ascii", "replace").strip()
+        text = lock.read_bytes()[:64].decode("ascii", "backslashreplace").strip()
     except OSError:
         return None, ""
     return (int(text), text) if text.isdigit() and int(text) > 0 else (None, text)

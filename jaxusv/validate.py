@@ -111,6 +111,7 @@ def check_count(where: str, value: int, limit: int = INT32_MAX, what: str = "") 
     fixed-width integer it is carried in; ``what`` says how the count arises."""
     if value > limit:
         kind = "an int32" if limit == INT32_MAX else "an int64" if limit == INT64_MAX else f"<= {limit}"
-        raise ConfigError(f"{where}: {what + ' = ' if what else ''}{value:,} is more than {kind} holds "
+        shown = f"{value:,}" if value < 10**15 else f"{float(value):.3g}"
+        raise ConfigError(f"{where}: {what + ' = ' if what else ''}{shown} is more than {kind} holds "
                           f"(at most {limit:,})", key=where)
     return value

@@ -95,7 +95,7 @@ def read_chunk(out: Path, plan: Plan, job: Job):
     another job's or run's file, or its checksum does not match its content."""
     path = Path(out) / CHUNKS / job.name
     if not path.is_file():
-        return None, "missing"
+        return None, "not a regular file" if path.exists() or path.is_symlink() else "missing"
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
