@@ -31,27 +31,27 @@ def _opt(default, **meta):
 
 @dataclass(frozen=True)
 class Simulation:
-    t_final: float = _opt(200.0, positive=True)
-    dt: float = _opt(0.005, positive=True)
-    record_every: int = _opt(100, positive=True)
-    precision: str = _opt("float64", choices=("float64", "float32"))
-    seed: int = _opt(0, nonnegative=True, maximum=2**63 - 1)  # jax.random.key takes int64
-    divergence_bound: float = _opt(100.0, positive=True)
+    t_final: float = _opt(200.0, positive=True, help="duration of the run, s; a whole number of dt")
+    dt: float = _opt(0.005, positive=True, help="RK4 step, s, or the wave-hold grid that adaptive substeps never cross; refused where RK4 is unstable, max beta_i/m_ii * dt >= 2.78")
+    record_every: int = _opt(100, positive=True, help="steps between recorded samples; must divide t_final / dt, so every sample lies on its labelled time")
+    precision: str = _opt("float64", choices=("float64", "float32"), help="floating-point precision of every leaf; float64 needs JAX's 64-bit mode")
+    seed: int = _opt(0, nonnegative=True, maximum=2**63 - 1, help="wave-noise seed; trajectory i uses fold_in(key(seed), i)")  # jax.random.key takes int64
+    divergence_bound: float = _opt(100.0, positive=True, help="|nu_i| above this (m/s, rad/s), or a non-finite state, counts as diverged")
     # R15: "adaptive" = error-controlled embedded pair (continuous mode), dt only places the
     # wave-hold breakpoints; "rk4" = fixed steps of dt; "auto" = adaptive in continuous mode
     # without an actuator lag (the fast mode of R15), RK4 in sampled and lag modes
     # (physical modes that fixed steps resolve).  Sampled mode always steps RK4 at dt.
-    integrator: str = _opt("auto", choices=("auto", "adaptive", "rk4"))
-    pair: str = _opt("dopri5", choices=("dopri5", "bosh3"))
-    rtol: float = _opt(1e-10, positive=True)  # 1e-10: RMS tau within 0.04 % of the limits (Table 2, seed 0)
-    atol: float = _opt(1e-10, positive=True)
-    max_substeps: int = _opt(100_000, positive=True)  # adaptive attempts per hold interval
+    integrator: str = _opt("auto", choices=("auto", "adaptive", "rk4"), help="\"adaptive\": error-controlled embedded pair; \"rk4\": fixed steps of dt; \"auto\": adaptive for the continuous law without lag, else RK4")
+    pair: str = _opt("dopri5", choices=("dopri5", "bosh3"), help="embedded pair of the adaptive integrator: Dormand-Prince 5(4) or Bogacki-Shampine 3(2)")
+    rtol: float = _opt(1e-10, positive=True, help="relative tolerance of the adaptive integrator; float32 needs >= 1e-6")  # 1e-10: RMS tau within 0.04 % of the limits (Table 2, seed 0)
+    atol: float = _opt(1e-10, positive=True, help="absolute tolerance of the adaptive integrator; float32 needs >= 1e-6")
+    max_substeps: int = _opt(100_000, positive=True, help="adaptive attempts per hold interval; an interval that runs out is reported \"not converged\"")  # adaptive attempts per hold interval
 
 
 @dataclass(frozen=True)
 class Vessel:
-    preset: str = _opt("paper", choices=tuple(vs.PRESETS))
-    overrides: Mapping[str, float] = field(default_factory=dict)
+    preset: str = _opt("paper", choices=tuple(vs.PRESETS), help="\"paper\": Table 1 plus the adaptive entries of Skjetne et al. 2004; \"skjetne2004\": that paper's values")
+    overrides: Mapping[str, float] = field(default_factory=dict, metadata={"help": "any model coefficient, overriding the preset (Xuu is X_|u|u, Yrv is Y_|r|v, ...)"})
 
     def params(self) -> vs.VesselParams:
         return vs.preset(self.preset, **self.overrides)
@@ -59,27 +59,27 @@ class Vessel:
 
 @dataclass(frozen=True)
 class Initial:
-    eta: tuple = _vec(3, (-10.0, -10.0, 0.0))
-    nu: tuple = _vec(3, (0.0, 0.0, 0.0))
-    theta_hat: Union[tuple, str] = _vec(8, (0.0,) * 8, choices=("true",))  # R9
+    eta: tuple = _vec(3, (-10.0, -10.0, 0.0), help="initial pose [x, y, psi]: m, m, rad")
+    nu: tuple = _vec(3, (0.0, 0.0, 0.0), help="initial velocity [u, v, r]: m/s, m/s, rad/s")
+    theta_hat: Union[tuple, str] = _vec(8, (0.0,) * 8, choices=("true",), help="initial estimate of the 8 unknown parameters; \"true\" starts from the true values")  # R9
 
 
 @dataclass(frozen=True)
 class Trajectory:
-    kind: str = _opt("paper", choices=("paper", "line"))
-    speed: float = 0.4
-    amplitude: float = 100.0
-    frequency: float = 0.01
-    phase_time: float = 80.0  # R3
-    t_switch: float = 200.0
-    curve_yaw: str = _opt("tangent", choices=("tangent", "printed"))  # R4
+    kind: str = _opt("paper", choices=("paper", "line"), help="region-centre path: \"paper\" (line, then a sinusoid after t_switch) or \"line\"")
+    speed: float = _opt(0.4, help="x0 = speed * t, m/s")
+    amplitude: float = _opt(100.0, help="y0 = amplitude * sin(frequency * (t - phase_time)) on the curve, m")
+    frequency: float = _opt(0.01, help="angular frequency of the sinusoid, rad/s")
+    phase_time: float = _opt(80.0, help="phase of the sinusoid, s: 80 as printed (y0 jumps 93 m at t = 200 s); 200 is continuous")  # R3
+    t_switch: float = _opt(200.0, help="time the line turns into the sinusoid, s")
+    curve_yaw: str = _opt("tangent", choices=("tangent", "printed"), help="heading on the curve: \"tangent\" = atan2(dy0/dt, dx0/dt); \"printed\" = w K_r cos(w (t - 80))")  # R4
 
 
 @dataclass(frozen=True)
 class Region:
-    radius: float = _opt(2.0, positive=True)
-    yaw_bound: float = _opt(0.08726646, positive=True)  # pi/36 as printed in docs/MODEL.md §9
-    scaling: tuple = _vec(3, (1.0, 1.0, 1.0), positive=True)
+    radius: float = _opt(2.0, positive=True, help="position bound R_p of the region, m")
+    yaw_bound: float = _opt(0.08726646, positive=True, help="yaw bound R_yaw of the region, rad (pi/36 as printed)")  # pi/36 as printed in docs/MODEL.md §9
+    scaling: tuple = _vec(3, (1.0, 1.0, 1.0), positive=True, help="constant diagonal of the scaling matrix L")
 
     def bounds(self):
         return (self.radius, self.radius, self.yaw_bound)
@@ -87,17 +87,17 @@ class Region:
 
 @dataclass(frozen=True)
 class Controller:
-    law: str = _opt("nttc", choices=("nttc", "rc"))
-    kp: tuple = _vec(3, (2.0, 2.0, 400.0), positive=True)
-    eps: float = _opt(5.0, positive=True)
-    beta: tuple = _vec(3, (10.0, 10.0, 1000.0), positive=True)
-    gamma: tuple = _vec(8, (7.5e-9, 2e-8, 4e-9, 1.5e-7, 1e-8, 1.5e-8, 1e-8, 1.5e-7), nonnegative=True)
-    omega: tuple = _vec(3, (0.5, 0.5, 0.5))
-    sigma: tuple = _vec(3, (0.1, 0.1, 0.001745))  # R8: sigma_3 read as 0.1 degree
-    ks: Optional[tuple] = _vec(3, None)            # R7: default ln(1+omega)/(R-sigma)
-    tau_max: tuple = _vec(3, (20.0, 15.0, 15.0), positive=True)
-    sampling: str = _opt("continuous", choices=("continuous", "sampled"))  # R13
-    period: float = _opt(0.005, positive=True)
+    law: str = _opt("nttc", choices=("nttc", "rc"), help="\"nttc\": adaptive non-strict tracking; \"rc\": region control, NTTC without the switching term")
+    kp: tuple = _vec(3, (2.0, 2.0, 400.0), positive=True, help="position and yaw gains k_p")
+    eps: float = _opt(5.0, positive=True, help="gain epsilon of the region term in the reference velocity")
+    beta: tuple = _vec(3, (10.0, 10.0, 1000.0), positive=True, help="diagonal of beta_v, the velocity-error gain")
+    gamma: tuple = _vec(8, (7.5e-9, 2e-8, 4e-9, 1.5e-7, 1e-8, 1.5e-8, 1e-8, 1.5e-7), nonnegative=True, help="diagonal of the adaptation gain Gamma")
+    omega: tuple = _vec(3, (0.5, 0.5, 0.5), help="switching-term weights omega, each in [0, 1]")
+    sigma: tuple = _vec(3, (0.1, 0.1, 0.001745), help="switching-term margins sigma, 0 < sigma_i < R_i; sigma_3 is read as 0.1 degree")  # R8: sigma_3 read as 0.1 degree
+    ks: Optional[tuple] = _vec(3, None, help="switching gains K_s; unset: the bound ln(1+omega)/(R-sigma) of Eq. 18; smaller values are refused")  # R7: default ln(1+omega)/(R-sigma)
+    tau_max: tuple = _vec(3, (20.0, 15.0, 15.0), positive=True, help="input saturation: N, N, N m")
+    sampling: str = _opt("continuous", choices=("continuous", "sampled"), help="\"continuous\": law evaluated at every stage; \"sampled\": every period, held (max beta_i/m_ii * period < 2)")  # R13
+    period: float = _opt(0.005, positive=True, help="sample period of the sampled law, s; a whole number of dt")
 
     def ks_bound(self, region: Region) -> tuple:
         return tuple(math.log1p(o) / (R - s) for o, s, R in zip(self.omega, self.sigma, region.bounds()))
@@ -108,16 +108,16 @@ class Controller:
 
 @dataclass(frozen=True)
 class Actuator:
-    time_constant: tuple = _vec(3, (0.0, 0.0, 0.0), nonnegative=True)  # R14
+    time_constant: tuple = _vec(3, (0.0, 0.0, 0.0), nonnegative=True, help="first-order thruster lag T per axis, s; 0 = none; refused if dt/T >= 2.78")  # R14
 
 
 @dataclass(frozen=True)
 class Waves:
-    enabled: bool = False
-    sigma: float = _opt(0.5, nonnegative=True)
-    lambda_: float = _opt(0.1, positive=True, key="lambda")
-    omega0: float = _opt(0.8, positive=True)
-    intensity: float = _opt(1.0, nonnegative=True)  # R11
+    enabled: bool = _opt(False, help="second-order wave force per DOF, body frame, exactly discretised, one key per trajectory")
+    sigma: float = _opt(0.5, nonnegative=True, help="gain sigma of h(s) = K_w s / (s^2 + 2 lambda omega0 s + omega0^2), K_w = 2 lambda omega0 sigma")
+    lambda_: float = _opt(0.1, positive=True, key="lambda", help="damping ratio lambda of the wave filter")
+    omega0: float = _opt(0.8, positive=True, help="peak frequency omega0 of the wave filter, rad/s")
+    intensity: float = _opt(1.0, nonnegative=True, help="white-noise intensity q; the stationary output variance is q lambda omega0 sigma^2")  # R11
 
 
 SECTIONS: dict[str, type] = {

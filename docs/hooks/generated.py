@@ -4,10 +4,11 @@
   Markdown (text cells as they are, code cells as fenced Python; nothing is executed);
 - ``changelog.md``: the repository's ``CHANGELOG.md`` (its ``docs/`` links made relative to the site);
 - in any page, a line ``<!-- generated: NAME -->`` is replaced by the reference that
-  ``docs/hooks/reference.py`` builds from the code (``config``, ``cli``).
+  ``docs/hooks/gen_reference.py`` builds from the code (``config``, ``cli``).
 """
 from __future__ import annotations
 
+import importlib.util
 import re
 import sys
 from pathlib import Path
@@ -20,8 +21,17 @@ MARKER = re.compile(r"^<!-- generated: ([a-z_]+) -->$", re.MULTILINE)
 
 if str(ROOT) not in sys.path:  # the checkout's jaxusv, not an installed one
     sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import reference  # noqa: E402  (the hooks folder is not a package)
+
+
+def _load(name: str):
+    """A module of this folder, loaded by path (the hooks folder is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+reference = _load("gen_reference")
 
 
 def notebook_markdown(path: Path) -> str:

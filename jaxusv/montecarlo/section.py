@@ -70,23 +70,22 @@ def _gain_key(where, key):
 
 @dataclass(frozen=True)
 class MonteCarlo:
-    """The ``[montecarlo]`` section (see the module docstring and README)."""
+    """The ``[montecarlo]`` section (see the module docstring; each field's ``help`` is its meaning)."""
 
-    seeds: int = 1                      # wave realisations per (gain set, level, perturbation)
-    seed: Optional[int] = None          # base seed; default simulation.seed
-    laws: Optional[tuple] = None        # default (controller.law,)
-    perturbations: int = 1              # draws per spread level
-    spread: tuple = (0.0,)              # levels: relative spread of all hydrodynamic coefficients,
-                                        # or {coefficient = spread} tables
-    distribution: str = "uniform"       # u ~ U[-1, 1] ("uniform") or N(0, 1) ("normal")
-    per_seed: bool = False              # a new draw for every seed index too
-    nominal_first: bool = False         # perturbation 0 is the nominal vessel and initial state
-    initial_spread: tuple = (0.0, 0.0, 0.0)  # absolute spread of initial eta (m, m, rad)
-    gains: tuple = ()                   # explicit gain sets (tables of [controller] keys)
-    grid: Mapping = field(default_factory=dict)  # key -> list of values; product, last key fastest
-    chunk_size: int = 4096              # trajectories per chunk file (rounded up to a multiple of lane)
-    lane: int = 256                     # trajectories per vmapped block (fixed: determinism)
-    record: int = 0                     # the first `record` trajectories of each law keep time series
+    seeds: int = field(default=1, metadata={"help": "wave realisations per (gain set, level, perturbation): seed indices 0 ... seeds-1", "positive": True})
+    seed: Optional[int] = field(default=None, metadata={"help": "base seed; unset: simulation.seed", "nonnegative": True, "maximum": 2**63 - 1})
+    laws: Optional[tuple] = field(default=None, metadata={"help": "laws to run, each its own compiled kernel; unset: [controller.law]", "choices": LAWS})
+    perturbations: int = field(default=1, metadata={"help": "vessel draws per spread level", "positive": True})
+    spread: tuple = field(default=(0.0,), metadata={"help": "a level or a list of levels: a relative spread of every hydrodynamic coefficient, or a table {Yvv = 0.2, m = 0.05} spreading only those", "type": "float, table or list of them", "allowed": "each in [0, 1)"})
+    distribution: str = field(default="uniform", metadata={"help": "factor 1 + s u with u ~ U[-1, 1] (\"uniform\") or N(0, 1) (\"normal\")", "choices": ("uniform", "normal")})
+    per_seed: bool = field(default=False, metadata={"help": "a new vessel draw for every seed index as well"})
+    nominal_first: bool = field(default=False, metadata={"help": "perturbation 0 is the nominal vessel and initial state at every level"})
+    initial_spread: tuple = field(default=(0.0, 0.0, 0.0), metadata={"help": "absolute spread of the initial eta: m, m, rad", "len": 3, "nonnegative": True})
+    gains: tuple = field(default=(), metadata={"help": "explicit gain sets: tables of [controller] keys (law and the gains)", "type": "list of tables", "allowed": "keys: " + ", ".join(GAIN_KEYS)})
+    grid: Mapping = field(default_factory=dict, metadata={"help": "product of value lists over the gain-set keys (last key varies fastest), placed after gains", "type": "table of lists", "allowed": "keys: " + ", ".join(GAIN_KEYS)})
+    chunk_size: int = field(default=4096, metadata={"help": "trajectories per chunk file, rounded up to a multiple of lane", "positive": True})
+    lane: int = field(default=256, metadata={"help": "trajectories per vmapped block and device, the compiled unit (fixed for bitwise determinism)", "positive": True})
+    record: int = field(default=0, metadata={"help": "the first N trajectories of each law keep full time series", "nonnegative": True})
 
     KEYS = ("seeds", "seed", "laws", "perturbations", "spread", "distribution", "per_seed", "nominal_first",
             "initial_spread", "gains", "grid", "chunk_size", "lane", "record")

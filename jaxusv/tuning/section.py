@@ -28,43 +28,43 @@ def _opt(default, **meta):
 class _Keys:
     """The [tuning] keys validated by :func:`jaxusv.config.parse_section` (all but ``free``)."""
 
-    beta: Optional[tuple] = field(default=None, metadata={"len": 3, "positive": True})  # initial; default [controller]
-    eps: Optional[float] = _opt(None, positive=True)
-    ks: Optional[tuple] = field(default=None, metadata={"len": 3, "positive": True})
-    w: tuple = field(default=(1.0, 1.0, 1.0), metadata={"len": 3, "nonnegative": True})
-    lambda_region: float = _opt(1e-4, nonnegative=True)
-    mode: str = _opt("auto", choices=MODES)
-    fallback: str = _opt("fd", choices=FALLBACKS)              # auto: the estimator of an exploded iteration
-    explosion_step: float = _opt(0.05, positive=True)          # relative gain step of the explosion test
-    explosion_ratio: float = _opt(1.0, positive=True)          # refused: predicted |change| > ratio x cost
-    es_directions: int = _opt(0, nonnegative=True)             # es: direction pairs (0: one per coordinate)
-    barrier: bool = True                                       # the reference-speed barrier on eps
-    barrier_margin: float = _opt(0.5, positive=True)           # eps <= margin x eps_max (docs/TUNING.md)
-    region_keeping: float = _opt(0.05, nonnegative=True)       # max drop of the in-region fraction after entry
-    optimizer: str = _opt("adam", choices=OPTIMIZERS)
-    learning_rate: float = _opt(0.5, positive=True)            # log-gain: 0.5 is a 65 % step
-    schedule: str = _opt("cosine", choices=SCHEDULES)
-    final_lr_fraction: float = _opt(0.2, positive=True)
-    clip_norm: float = _opt(1.0, positive=True)
-    iterations: int = _opt(30, nonnegative=True)
-    seeds_per_iteration: int = _opt(8, positive=True)
-    horizon: Optional[float] = _opt(None, positive=True)       # s; default simulation.t_final
-    perturbation: float = _opt(0.1, nonnegative=True)          # relative uniform spread, hydrodynamic coefficients
-    seed: Optional[int] = _opt(None, nonnegative=True)         # default simulation.seed
-    fd_step: float = _opt(0.05, positive=True)
-    stability_margin: float = _opt(0.98, positive=True)
-    checkpoint_every: int = _opt(5, positive=True)
-    eval_trajectories: int = _opt(32, nonnegative=True)
-    eval_horizon: Optional[float] = _opt(None, positive=True)  # s; default simulation.t_final
-    random_search: bool = True
-    random_search_range: float = _opt(3.0, positive=True)
-    allow_continuous: bool = False
-    max_steps: float = _opt(1e11, positive=True)               # trajectory-steps a run may take (.work)
+    beta: Optional[tuple] = field(default=None, metadata={"len": 3, "positive": True, "help": "initial beta_v; unset: [controller] beta"})
+    eps: Optional[float] = _opt(None, positive=True, help="initial epsilon; unset: [controller] eps")
+    ks: Optional[tuple] = field(default=None, metadata={"len": 3, "positive": True, "help": "initial K_s; unset: [controller] ks or its lower bound"})
+    w: tuple = field(default=(1.0, 1.0, 1.0), metadata={"len": 3, "nonnegative": True, "help": "weights w_i of the input terms (rms_tau_i / tau_max_i)^2 of the cost"})
+    lambda_region: float = _opt(1e-4, nonnegative=True, help="weight of the mean region potential in the cost")
+    mode: str = _opt("auto", choices=MODES, help="gradient estimator: \"auto\" (pathwise with an explosion test and a fallback), \"reverse\", \"forward\", \"fd\" (central differences), \"es\" (antithetic Gaussian smoothing)")
+    fallback: str = _opt("fd", choices=FALLBACKS, help="estimator of an iteration whose pathwise gradient the explosion test refuses (auto mode)")
+    explosion_step: float = _opt(0.05, positive=True, help="relative gain step of the explosion test")
+    explosion_ratio: float = _opt(1.0, positive=True, help="a pathwise gradient is refused when it predicts a change above this times the cost for that step")
+    es_directions: int = _opt(0, nonnegative=True, help="direction pairs of es; 0: one per coordinate")
+    barrier: bool = _opt(True, help="cap eps at barrier_margin times the reference-speed barrier eps_max, derived from the model")
+    barrier_margin: float = _opt(0.5, positive=True, help="eps <= barrier_margin x eps_max; in (0, 1]")
+    region_keeping: float = _opt(0.05, nonnegative=True, help="refuse gains whose in-region fraction after entry falls more than this below the initial gains'; in [0, 1]")
+    optimizer: str = _opt("adam", choices=OPTIMIZERS, help="optax optimiser on the log-gains")
+    learning_rate: float = _opt(0.5, positive=True, help="step size in log-gain (0.5 is a factor 1.65)")
+    schedule: str = _opt("cosine", choices=SCHEDULES, help="learning-rate schedule over the iterations")
+    final_lr_fraction: float = _opt(0.2, positive=True, help="final learning rate as a fraction of learning_rate (cosine, exponential); in (0, 1]")
+    clip_norm: float = _opt(1.0, positive=True, help="global-norm clip of the gradient")
+    iterations: int = _opt(30, nonnegative=True, help="optimisation iterations")
+    seeds_per_iteration: int = _opt(8, positive=True, help="training samples (wave seed and perturbed vessel) per iteration, drawn afresh every iteration")
+    horizon: Optional[float] = _opt(None, positive=True, help="training horizon, s, a whole number of dt; unset: simulation.t_final")
+    perturbation: float = _opt(0.1, nonnegative=True, help="relative uniform spread of the hydrodynamic coefficients in training; < 1")
+    seed: Optional[int] = _opt(None, nonnegative=True, help="seed of the training draws, the random search and the held-out set; unset: simulation.seed")
+    fd_step: float = _opt(0.05, positive=True, help="step in log-gain of the finite differences; <= 1")
+    stability_margin: float = _opt(0.98, positive=True, help="beta stays below this times the sampling / fixed-step stability bound of the lightest perturbed vessel; in (0, 1)")
+    checkpoint_every: int = _opt(5, positive=True, help="iterations between checkpoints")
+    eval_trajectories: int = _opt(32, nonnegative=True, help="held-out trajectories of the final comparison (0: none)")
+    eval_horizon: Optional[float] = _opt(None, positive=True, help="held-out horizon, s; unset: simulation.t_final")
+    random_search: bool = _opt(True, help="also run a random search with the tuner's rollout budget, for comparison")
+    random_search_range: float = _opt(3.0, positive=True, help="random-search candidates lie within this factor of the initial gains; > 1")
+    allow_continuous: bool = _opt(False, help="allow tuning the continuous law without an actuator lag, whose input metrics depend on dt")
+    max_steps: float = _opt(1e11, positive=True, help="trajectory-steps a run may take; a larger run is refused before anything compiles")
 
 
 @dataclass(frozen=True)
 class Tuning(_Keys):
-    free: tuple = TUNABLE
+    free: tuple = _opt(TUNABLE, choices=TUNABLE, help="the gains to tune, a subset of eps, beta, ks (the others stay fixed)")
 
     @classmethod
     def from_table(cls, name: str, raw: Mapping) -> "Tuning":

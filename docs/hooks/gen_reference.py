@@ -44,7 +44,8 @@ def toml(value) -> str:
     if isinstance(value, str):
         return f'"{value}"'
     if isinstance(value, float):
-        return repr(value)
+        short = f"{value:.6g}"
+        return short if "e" in short and float(short) == value else repr(value)
     if isinstance(value, (tuple, list)):
         return "[" + ", ".join(toml(v) for v in value) + "]"
     if isinstance(value, typing.Mapping):
@@ -69,6 +70,8 @@ def _type(hint, meta) -> str:
             text += " or string"
     elif meta.get("type"):
         text = meta["type"]
+    elif meta.get("choices") and args and (typing.get_origin(args[0]) or args[0]) is tuple:
+        text = "list of strings"
     else:
         names = {bool: "bool", int: "int", float: "float", str: "string", tuple: "list"}
         text = " or ".join(names.get(typing.get_origin(a) or a, getattr(a, "__name__", str(a))) for a in args)
@@ -84,7 +87,8 @@ def _allowed(meta) -> str:
     if meta.get("nonnegative"):
         parts.append("≥ 0" + (" each" if "len" in meta else ""))
     if "maximum" in meta:
-        parts.append(f"≤ {meta['maximum']}")
+        m = meta["maximum"]
+        parts.append("≤ 2⁶³ − 1" if m == 2**63 - 1 else f"≤ {m}")
     if meta.get("allowed"):
         parts.append(meta["allowed"])
     return "; ".join(parts)
@@ -101,12 +105,13 @@ def config_entries() -> list[Entry]:
         for f in dataclasses.fields(cls):
             if f.name == "overrides" and name == "vessel":
                 out.append(Entry(name, "<coefficient>", "float", "the preset's",
-                                 ", ".join(f"`{c}`" for c in vs.COEFFICIENTS),
+                                 "finite; <coefficient> one of " + ", ".join(vs.COEFFICIENTS),
                                  f.metadata.get("help", "")))
                 continue
             meta = f.metadata
-            out.append(Entry(name, key_name(f), _type(hints[f.name], meta), toml(_default(f)), _allowed(meta),
-                             meta.get("help", "")))
+            kind = _type(hints[f.name], meta)
+            allowed = _allowed(meta) or {"bool": "true, false", "float": "finite"}.get(kind.split(" ")[0], "")
+            out.append(Entry(name, key_name(f), kind, toml(_default(f)), allowed, meta.get("help", "")))
     return out
 
 
@@ -190,7 +195,7 @@ def missing_help() -> list[str]:
 
 
 def main(argv: Optional[list] = None) -> int:
-    """``python docs/hooks/reference.py config|cli``: print one reference (for a look)."""
+    """``python docs/hooks/gen_reference.py config|cli``: print one reference (for a look)."""
     import sys
 
     argv = sys.argv[1:] if argv is None else argv
