@@ -17,6 +17,7 @@ theme:
 
 exclude_docs: |
   hooks/
+  scripts/
 
 hooks:
   - docs/hooks/generated.py

@@ -117,3 +117,18 @@ def test_site_builds_strictly(tmp_path):
     for name in ("01_paper_reproduction", "02_monte_carlo", "03_gain_tuning"):
         assert (site / "examples" / name / "index.html").is_file()
     assert "jaxusv.simulate" in (site / "reference" / "api" / "index.html").read_text()
+
+
+def test_readme_is_short_and_its_links_resolve():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.encode()) <= 8192
+    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+        if not re.match(r"[a-z]+:", target):
+            assert (ROOT / target).exists(), target
+
+
+def test_ci_runs_the_readme_test_command_verbatim():
+    readme = (ROOT / "README.md").read_text()
+    command = readme.split("# 2. run the tests", 1)[1].split("\n", 2)[1].strip()
+    assert command.startswith("pip install") and "pytest" in command, command
+    assert command in (ROOT / ".ci" / "run").read_text().splitlines()
