@@ -7,6 +7,7 @@ repo_name: jaxusv
 
 theme:
   name: material
+  font: false  # system fonts: no request to a font service
   features:
     - navigation.sections
     - navigation.top
@@ -41,6 +42,15 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.highlight
   - pymdownx.details
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_css:
+  - stylesheets/extra.css
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
 
 plugins:
   - search
@@ -50,6 +60,9 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/hooks/griffe_roles.py:SphinxRoles
+            line_length: 88
             show_source: false
             show_root_heading: true
             show_root_full_path: true

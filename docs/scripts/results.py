@@ -62,7 +62,9 @@ class Stamp:
     def __init__(self):
         self.date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
         self.commit = _git("rev-parse", "--short", "HEAD") or "unknown"
-        self.dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+        # code that can change a result: everything but the documentation itself
+        self.dirty = bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs", ":!README.md",
+                               ":!CHANGELOG.md"))
         self.machine = f"{cpu_model()}, {os.cpu_count()} cores"
         self.load_start = load()
         self.load_end = None
@@ -75,7 +77,7 @@ class Stamp:
         self.wall_s = (datetime.datetime.now(datetime.timezone.utc) - self.started).total_seconds()
 
     def markdown(self) -> str:
-        tree = " with uncommitted changes" if self.dirty else ""
+        tree = " with uncommitted changes to the code" if self.dirty else ""
         cmds = "\n".join(f"    {c}" for c in self.commands)
         return (f"Measured {self.date} at commit `{self.commit}`{tree}, on {self.machine} "
                 f"(load average {self.load_start} at the start, {self.load_end} at the end; the machine "
