@@ -5,17 +5,16 @@ XLA lowers for a platform), not by dtype alone: on CPU float64 uses them, elsewh
 and in float32 the library functions are used.
 
 XLA's CPU backend evaluates float64 ``sin``, ``cos`` and ``atan2`` one element at a
-time; in the rollout's step they cost more than the rest of the arithmetic together
-(measured in a scan over 1024 lanes: sin 8.9, cos 9.4, atan2 19.6 ns an element,
-against 0.2 for a multiply-add; benchmarks/README.md).  Written
-with polynomials and selects, they compile into the step's fused loops:
+time, each at tens of times the cost of a multiply-add, so in the rollout's step they
+cost more than the rest of the arithmetic together (benchmarks/README.md).
+Written with polynomials and selects, they compile into the step's fused loops:
 
 * :func:`sincos`: Cody-Waite reduction by pi/2 (three-part constant, exact for
   |x| < 2^19 pi/2 ~ 8e5 rad) and fdlibm's minimax kernels on [-pi/4, pi/4]; within
   2 ulp of ``numpy`` (``tests/test_elementary.py``).  Beyond |x| ~ 8e5 accuracy
   degrades; angles in this model stay far below.
 * :func:`atan2`: fdlibm's ``atan`` of the ratio with |ratio| <= 1, plus the quadrant
-  (``jnp.arctan`` is no faster than ``atan2`` here: 8.2 ns an element).
+  (``jnp.arctan`` is no faster than ``atan2`` here).
 
 Both carry their exact derivatives (``jax.custom_jvp``), so ``jax.jvp``/``grad`` see
 cos / -sin and (x dy - y dx) / (x^2 + y^2), not the polynomials' derivatives.
@@ -137,6 +136,6 @@ def _atan2_jvp(primals, tangents):
 
 
 def wrap_angle(a):
-    """Wrap to (-pi, pi]: a + 2 pi floor((pi - a) / 2 pi) (``jnp.mod`` costs 25x more)."""
+    """Wrap to (-pi, pi]: a + 2 pi floor((pi - a) / 2 pi) (several times cheaper than ``jnp.mod``)."""
     two_pi = 2.0 * np.pi
     return a + two_pi * jnp.floor((np.pi - a) * (1.0 / two_pi))

@@ -9,7 +9,7 @@ pairs of uniforms into pairs of independent standard normals.
 Everything is element-wise integer and float arithmetic, so it compiles into the
 rollout's step loop: no table of draws, no nested loop (``jax.random.normal`` on CPU
 runs Threefry as a rolled 5-iteration loop and the inverse error function, and
-drawing the waves that way cost more than the whole closed loop, see
+drawing the waves that way costs more than the whole closed loop, see
 benchmarks/README.md).  Resolution: float64 uniforms carry 53 random bits (two
 hashes a uniform), so |z| reaches 8.5; float32 ones carry 24 (one hash a pair).
 """

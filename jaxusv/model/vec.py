@@ -9,8 +9,7 @@ Why not (3,) arrays: under ``jax.vmap`` a (3,) vector becomes a (batch, 3) array
 the 3 innermost, and every ``nu[1]``, ``jnp.stack`` and ``J @ v`` a strided slice, a
 concatenate or a tiny batched dot -- about 230 kernels a step that XLA's CPU backend
 could not fuse.  With tuples each component becomes one contiguous (batch,) array
-and the whole RK4 step compiles to element-wise loop fusions (benchmarks/README.md,
-"What changed").
+and the whole RK4 step compiles to element-wise loop fusions (benchmarks/README.md).
 """
 from __future__ import annotations
 
