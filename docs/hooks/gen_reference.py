@@ -162,7 +162,8 @@ def _option_rows(p: argparse.ArgumentParser) -> list[str]:
                 names += " " + (a.metavar if isinstance(a.metavar, str) else a.dest.upper())
         else:
             names = a.metavar if isinstance(a.metavar, str) else a.dest
-        default = "" if a.default in (None, False, argparse.SUPPRESS) or a.nargs == 0 else f"`{toml(a.default)}`"
+        empty = a.default in (None, False, argparse.SUPPRESS) or a.default == [] or a.nargs == 0
+        default = "" if empty else f"`{toml(a.default)}`"
         helptext = (a.help or "") % {"default": a.default, "prog": p.prog} if a.help and "%" in a.help else (a.help or "")
         rows.append(f"| `{_cell(names)}` | {default} | {_cell(helptext)} |")
     return rows

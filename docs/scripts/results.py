@@ -7,8 +7,9 @@ produced it.  It rewrites only the part of a page between ``<!-- run: NAME -->``
 ``<!-- end run: NAME -->``, and saves the numbers it read as ``docs/results/data/NAME.json``.
 
     python docs/scripts/results.py table2 [--t-final 200] [--seeds 64] [--converged-seeds 0]
-    python docs/scripts/results.py tuning RUN_DIR [RUN_DIR ...]   # directories of `jaxusv tune`
+    python docs/scripts/results.py tuning [--sweeps SWEEP ...] [--set tuning.iterations=5 ...]
     python docs/scripts/results.py bench [--t-final 2] [--repeats 3] [--batches 256 1024]
+    python docs/scripts/results.py render table2|tuning|bench     # re-render from the saved data
 
 Run it from the repository root; ``--work DIR`` keeps the run directories (default: a
 temporary folder).
@@ -57,18 +58,17 @@ def load() -> str:
 
 
 class Stamp:
-    """Where and when a table was measured."""
+    """Where and when a table was measured (saved with its numbers, so a page can be re-rendered)."""
 
-    def __init__(self):
+    def __init__(self, work: Path | None = None):
         self.date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
         self.commit = _git("rev-parse", "--short", "HEAD") or "unknown"
-        # code that can change a result: everything but the documentation itself
-        self.dirty = bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs", ":!README.md",
-                               ":!CHANGELOG.md"))
+        self.uncommitted = [line[3:] for line in _git("status", "--porcelain", "--untracked-files=no").splitlines()]
         self.machine = f"{cpu_model()}, {os.cpu_count()} cores"
         self.load_start = load()
         self.load_end = None
         self.commands: list[str] = []
+        self.work = str(work) if work else None
         self.started = datetime.datetime.now(datetime.timezone.utc)
         self.wall_s = None
 
@@ -76,22 +76,30 @@ class Stamp:
         self.load_end = load()
         self.wall_s = (datetime.datetime.now(datetime.timezone.utc) - self.started).total_seconds()
 
-    def markdown(self) -> str:
-        tree = " with uncommitted changes to the code" if self.dirty else ""
-        cmds = "\n".join(f"    {c}" for c in self.commands)
-        return (f"Measured {self.date} at commit `{self.commit}`{tree}, on {self.machine} "
-                f"(load average {self.load_start} at the start, {self.load_end} at the end; the machine "
-                f"is shared, so wall times are noisy), in {self.wall_s:.0f} s. Commands:\n\n{cmds}\n")
+    def command(self, text: str) -> None:
+        self.commands.append(text.replace(self.work, "$WORK") if self.work else text)
 
     def as_dict(self) -> dict:
-        return {"date": self.date, "commit": self.commit, "dirty": self.dirty, "machine": self.machine,
-                "load_start": self.load_start, "load_end": self.load_end, "wall_s": self.wall_s,
-                "commands": self.commands}
+        return {k: getattr(self, k) for k in ("date", "commit", "uncommitted", "machine", "load_start", "load_end",
+                                              "wall_s", "commands")}
+
+
+def stamp_markdown(p: dict) -> str:
+    """The provenance paragraph of a table, from :meth:`Stamp.as_dict`."""
+    changed = p.get("uncommitted") or []
+    tree = ""
+    if changed:
+        shown = ", ".join(f"`{c}`" for c in changed[:6]) + (", ..." if len(changed) > 6 else "")
+        tree = f" with uncommitted changes to {shown}"
+    cmds = "\n".join(f"    {c}" for c in p["commands"])
+    return (f"Measured {p['date']} at commit `{p['commit']}`{tree}, on {p['machine']} (load average "
+            f"{p['load_start']} at the start, {p['load_end']} at the end: the machine is shared, so wall times are "
+            f"noisy), in {p['wall_s']:.0f} s. Commands (`$WORK` is a scratch directory):\n\n{cmds}\n")
 
 
 def run(stamp: Stamp, args: list[str]) -> None:
     """``python -m jaxusv ARGS`` from the repository root, recorded in ``stamp``."""
-    stamp.commands.append("python -m jaxusv " + " ".join(shlex.quote(a) for a in args))
+    stamp.command("python -m jaxusv " + " ".join(shlex.quote(a) for a in args))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, "-m", "jaxusv", *args], cwd=ROOT, env=env, capture_output=True,
                           text=True)
@@ -111,11 +119,17 @@ def write_section(page: Path, name: str, text: str) -> None:
     page.write_text(f"{head}{begin}\n{text.strip()}\n{end}{tail}")
 
 
-def save(name: str, stamp: Stamp, data: dict) -> None:
+def save(name: str, stamp: Stamp, data: dict) -> dict:
+    """Write ``docs/results/data/NAME.json``: the numbers a table shows and their provenance."""
     out = RESULTS / "data" / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"provenance": stamp.as_dict(), **data}, indent=1, allow_nan=False,
-                              default=lambda x: None) + "\n")
+    data = {"provenance": stamp.as_dict(), **data}
+    out.write_text(json.dumps(data, indent=1, allow_nan=False, default=lambda x: None) + "\n")
+    return data
+
+
+def saved(name: str) -> dict:
+    return json.loads((RESULTS / "data" / f"{name}.json").read_text())
 
 
 def three(values, digits=3) -> str:
@@ -142,12 +156,11 @@ def _mode_label(summary_mode: dict, convergence: dict) -> str:
 
 
 def table2(args) -> None:
-    from jaxusv.paper.scenarios import PAPER_TABLE2
-
-    stamp = Stamp()
+    stamp = Stamp(args.work)
     work = Path(args.work or tempfile.mkdtemp(prefix="jaxusv-table2-"))
+    stamp.work = str(work)
     horizon = ["simulation.t_final=" + repr(float(args.t_final))]
-    columns, data = [], {"t_final": args.t_final, "columns": {}}
+    data = {"t_final": args.t_final, "columns": {}}
     for name, changes in MODES.items():
         seed0 = {}
         for law in LAWS:
@@ -157,8 +170,6 @@ def table2(args) -> None:
             s = json.loads((out / "summary.json").read_text())
             seed0[law] = {"rms_tau": s["trajectories"][0]["rms_tau"], "mode": s["mode"],
                           "convergence": s["convergence"], "provenance": s["provenance"]}
-        label = _mode_label(seed0["nttc"]["mode"], seed0["nttc"]["convergence"])
-        columns.append((f"{name}, seed 0", label, {law: three(seed0[law]["rms_tau"]) for law in LAWS}))
         data["columns"][f"{name}, seed 0"] = seed0
         n = args.converged_seeds if name == "converged" else args.seeds
         if n:
@@ -166,36 +177,58 @@ def table2(args) -> None:
             run(stamp, ["montecarlo", SWEEP, "--out", str(out), "--force",
                         *_sets(horizon + changes + [f"montecarlo.seeds={n}", 'montecarlo.laws=["rc","nttc"]'])])
             s = json.loads((out / "summary.json").read_text())
-            cells, groups = {}, {}
-            for g in s["groups"]:
-                m = g["metrics"]["rms_tau"]
-                half = [(hi - lo) / 2 for lo, hi in zip(m["ci95_low"], m["ci95_high"])]
-                cells[g["law"]] = f"{three(m['mean'])} (± {max(half):.3f})"
-                groups[g["law"]] = {"mean": m["mean"], "ci95_low": m["ci95_low"], "ci95_high": m["ci95_high"],
-                                    "n": g["n"], "n_diverged": g["n_diverged"]}
-            conv = s["convergence"]["nttc"] if "nttc" in s["convergence"] else s["convergence"]
-            label = _mode_label(s["mode"] | {"integrator": conv.get("integrator")}, conv)
-            columns.append((f"{name}, Monte Carlo n = {n}", label, cells))
+            groups = {g["law"]: {"mean": g["metrics"]["rms_tau"]["mean"], "ci95_low": g["metrics"]["rms_tau"]["ci95_low"],
+                                 "ci95_high": g["metrics"]["rms_tau"]["ci95_high"], "n": g["n"],
+                                 "n_diverged": g["n_diverged"]} for g in s["groups"]}
             data["columns"][f"{name}, Monte Carlo n = {n}"] = {"groups": groups, "mode": s["mode"],
                                                                "convergence": s["convergence"]}
     stamp.finish()
-    device = data["columns"][next(iter(data["columns"]))]
-    device = device["nttc"]["provenance"] if "nttc" in device else {}
-    lines = [f"RMS {' / '.join(DOF)} (N, N, N m), waves, straight line, {args.t_final:g} s.", ""]
+    render_table2(save("table2", stamp, data))
+
+
+def render_table2(data: dict) -> None:
+    """The Table 2 section of ``docs/results/table2.md`` from its saved data."""
+    from jaxusv.paper.scenarios import PAPER_TABLE2
+
+    columns, device = [], {}
+    for name, col in data["columns"].items():
+        if "groups" in col:  # a Monte Carlo column
+            cells = {}
+            for law, g in col["groups"].items():
+                half = max((hi - lo) / 2 for lo, hi in zip(g["ci95_low"], g["ci95_high"]))
+                cells[law] = f"{three(g['mean'])} (± {half:.3f})"
+            conv = col["convergence"].get("nttc", col["convergence"])
+            label = _mode_label({**col["mode"], "integrator": conv.get("integrator")}, conv)
+        else:
+            cells = {law: three(col[law]["rms_tau"]) for law in LAWS}
+            label = _mode_label(col["nttc"]["mode"], col["nttc"]["convergence"])
+            device = device or col["nttc"]["provenance"]
+        columns.append((name, label, cells))
+    t_final = data["t_final"]
+    lines = [f"RMS {' / '.join(DOF)} (N, N, N m), waves, straight line, {t_final:g} s.", ""]
+    if t_final != 200.0:
+        lines = [f"!!! warning \"Short run\"\n    {t_final:g} s instead of the paper's 200 s: these numbers show "
+                 "the pipeline, not the paper's scenario.", ""] + lines
     lines += ["| | paper | " + " | ".join(c[0] for c in columns) + " |",
               "|---|---|" + "---|" * len(columns),
               "| integration | as printed | " + " | ".join(c[1] for c in columns) + " |"]
     for law in LAWS:
-        lines.append(f"| {law.upper()} | {three(PAPER_TABLE2[law], 2)} | " + " | ".join(c[2][law] for c in columns) + " |")
-    lines += ["", "Monte Carlo cells are means with the largest 95 % CI half-width of the three. "
-              f"JAX {device.get('jax', '?')} on {device.get('device', '?')} "
-              f"({device.get('n_devices', '?')} devices).", "", stamp.markdown()]
-    if args.t_final != 200.0:
-        lines.insert(0, f"!!! warning \"Short run\"\n    {args.t_final:g} s instead of the paper's 200 s: these "
-                        "numbers show the pipeline, not the paper's scenario.\n")
+        lines.append(f"| {law.upper()} | {three(PAPER_TABLE2[law], 2)} | "
+                     + " | ".join(c[2].get(law, "n/a") for c in columns) + " |")
+    lines += ["", "Monte Carlo cells are means over wave seeds 0 … n−1 with the largest 95 % CI half-width of the "
+              "three. *converged*: the adaptive integrator finished every hold interval within its tolerances; "
+              "*not converged*: fixed 5 ms steps cannot follow the continuous law's fast mode, so the input metrics "
+              "are the step's; *not checked*: the sampled law, whose run does not check convergence (halving dt "
+              "moves its Monte Carlo means by less than their CIs: [step-size convergence](convergence.md)). "
+              f"JAX {device.get('jax', '?')} on {device.get('device', '?')} ({device.get('n_devices', '?')} devices).",
+              "", stamp_markdown(data["provenance"])]
     write_section(RESULTS / "table2.md", "table2", "\n".join(lines))
-    save("table2", stamp, data)
-    print(f"results: wrote {RESULTS / 'table2.md'} ({stamp.wall_s:.0f} s)")
+    print(f"results: wrote {RESULTS / 'table2.md'}")
+
+
+def render(args) -> None:
+    """Re-render a page's section from its saved data (after a change of layout, not of numbers)."""
+    {"table2": render_table2, "tuning": render_tuning, "bench": render_bench}[args.name](saved(args.name))
 
 
 # -- tuning -------------------------------------------------------------------------------------
@@ -210,78 +243,91 @@ def _pct(p) -> str:
 
 
 def tuning(args) -> None:
-    stamp = Stamp()
-    rows, data = [], {}
-    for run_dir in map(Path, args.runs):
-        s = json.loads((run_dir / "summary.json").read_text())
-        cfg, m = s["config"], s["mode"]
-        tun = cfg.get("tuning", {})
-        stamp.commands.append(f"jaxusv tune ... --out {run_dir.name}  (config in {run_dir.name}/summary.json)")
+    stamp = Stamp(args.work)
+    work = Path(args.work or tempfile.mkdtemp(prefix="jaxusv-tuning-"))
+    stamp.work = str(work)
+    runs = {}
+    for sweep in args.sweeps:
+        out = work / Path(sweep).stem
+        run(stamp, ["tune", sweep, "--out", str(out), "--force", *_sets(args.changes)])
+        s = json.loads((out / "summary.json").read_text())
+        held = s.get("held_out") or {}
+        runs[Path(sweep).stem] = {
+            **{k: s.get(k) for k in ("status", "mode", "iterations", "rollouts", "initial_gains", "tuned_gains",
+                                     "timing", "convergence")},
+            "tuning": s["config"].get("tuning", {}),
+            "held_out": {"n": held.get("n"), "horizon": held.get("horizon"), "summary": held.get("summary", {}),
+                         "paired": held.get("paired", {})}}
+    stamp.finish()
+    render_tuning(save("tuning", stamp, {"runs": runs}))
+
+
+def render_tuning(data: dict) -> None:
+    rows = []
+    for name, r in data["runs"].items():
+        m, tun, held = r["mode"], r["tuning"], r["held_out"]
         mode = m["sampling"] + (f" {1 / m['period']:g} Hz" if m.get("period") else "")
         if any(m.get("lag") or []):
             mode += f", lag T = {m['lag']} s"
-        conv = s.get("convergence", {}).get("status") or (
-            "not checked by the run (a physical mode: see step-size convergence)")
-        held = s.get("held_out") or {}
-        paired = held.get("paired", {})
-        summ = held.get("summary", {})
+        conv = (r.get("convergence") or {}).get("status") or "not checked"
+        summ, paired = held.get("summary", {}), held.get("paired", {})
         rows.append([
-            run_dir.name, m["law"], m["gradient"] + " (" + ", ".join(f"{k} {v}" for k, v in m["estimators"].items()) + ")",
-            f"{s['iterations']} × {tun.get('seeds_per_iteration')}, {m['horizon']:g} s",
-            f"{held.get('n', 0)} × {held.get('horizon', 0):g} s",
-            f"{mode}, RK4 at {m['dt'] * 1e3:g} ms: {conv}",
-            s.get("status", "?"),
-            _pct(paired.get("tuned", {}).get("cost")),
-            _pct(paired.get("random_search", {}).get("cost")),
+            f"`{name}`", m["law"].upper(),
+            m["gradient"] + " (" + ", ".join(f"{k} {v}" for k, v in m["estimators"].items()) + ")",
+            f"{r['iterations']} × {tun.get('seeds_per_iteration')}, {m['horizon']:g} s",
+            f"{held.get('n') or 0} × {held.get('horizon') or 0:g} s",
+            f"{mode}, RK4 at {m['dt'] * 1e3:g} ms: **{conv}**", r.get("status", "?"),
+            _pct(paired.get("tuned", {}).get("cost")), _pct(paired.get("random_search", {}).get("cost")),
             " / ".join(f"{summ[k]['in_region_fraction_after_entry']:.2f}" if k in summ else "n/a"
                        for k in ("initial", "tuned")),
         ])
-        data[run_dir.name] = {k: s.get(k) for k in ("status", "mode", "iterations", "rollouts", "initial_gains",
-                                                    "tuned_gains", "timing", "config")}
-        data[run_dir.name]["held_out"] = {"n": held.get("n"), "horizon": held.get("horizon"), "summary": summ,
-                                          "paired": paired}
-    stamp.finish()
-    lines = ["| run | law | gradient mode (estimators used) | training: iterations × samples, horizon | held-out | "
+    lines = ["| sweep | law | gradient mode (estimators used) | training: iterations × samples, horizon | held-out | "
              "integration | status | held-out cost, tuned vs initial | random search vs initial | "
-             "in-region after entry, initial / tuned |", "|---|---|---|---|---|---|---|---|---|---|"]
-    lines += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
-    lines += ["", "Costs are paired relative differences over the held-out trajectories, with 95 % CIs; "
-              "\"initial\" is the configured gains.", "", stamp.markdown()]
+             "in-region fraction after entry, initial / tuned |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| " + " | ".join(map(str, row)) + " |" for row in rows]
+    lines += ["", "Costs are paired relative differences over the held-out trajectories with 95 % CIs; *initial* is "
+              "the sweep's configured gains. *not checked*: the sampled law, whose run does not check convergence "
+              "(halving dt moves its Monte Carlo means by less than their CIs: "
+              "[step-size convergence](convergence.md)).", "", stamp_markdown(data["provenance"])]
     write_section(RESULTS / "tuning.md", "tuning", "\n".join(lines))
-    save("tuning", stamp, {"runs": data})
     print(f"results: wrote {RESULTS / 'tuning.md'}")
 
 
 # -- benchmarks ---------------------------------------------------------------------------------
 
 def bench(args) -> None:
-    stamp = Stamp()
+    stamp = Stamp(args.work)
     work = Path(args.work or tempfile.mkdtemp(prefix="jaxusv-bench-"))
+    stamp.work = str(work)
     out = work / "bench.json"
     opts = ["--batch", *map(str, args.batches), "--t-final", repr(float(args.t_final)), "--repeats", str(args.repeats),
             "--no-grad", "--no-roofline", "--quiet", "--json", str(out)]
-    stamp.commands.append("python -m benchmarks " + " ".join(shlex.quote(o) for o in opts[:-2]) + " --json FILE")
+    stamp.command("python -m benchmarks " + " ".join(shlex.quote(o) for o in opts))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, "-m", "benchmarks", *opts], cwd=ROOT, env=env, capture_output=True,
                           text=True)
     if done.returncode != 0:
         raise SystemExit(f"results: the benchmark failed ({done.returncode}): {done.stderr.strip()[-400:]}")
     stamp.finish()
-    b = json.loads(out.read_text())
+    render_bench(save("bench", stamp, {"t_final": args.t_final, "repeats": args.repeats,
+                                       "benchmark": json.loads(out.read_text()), "report": done.stdout.strip()}))
+
+
+def render_bench(data: dict) -> None:
+    b = data["benchmark"]
     sc = b.get("scenario", {})
     lines = [f"Table 2 workload ({sc.get('law', '?')}, {sc.get('sampling', '?')}, waves, dt = {sc.get('dt', 0):g} s), "
-             f"timed over {args.t_final:g} s, median of {args.repeats}, compile excluded. Integration: fixed-step "
-             "RK4, the kernel the peers share; its input metrics are **not converged** in continuous mode, "
-             "which a throughput figure does not need.", "",
+             f"timed over {data['t_final']:g} s, median of {data['repeats']}, compile excluded. Integration: "
+             "fixed-step RK4, the kernel the peers share; in continuous mode its input metrics are **not "
+             "converged**, which a throughput figure does not need.", "",
              "| batch | JAX steps/s | Numba steps/s | JAX/Numba | JAX/NumPy | JAX compile s |", "|---|---|---|---|---|---|"]
     for r in b.get("rows", []):
         j, n = r.get("jax", {}), r.get("numba", {})
         lines.append(f"| {r.get('batch')} | {_fmt(j.get('steps_per_s'))} | {_fmt(n.get('steps_per_s'))} | "
                      f"{_fmt(r.get('jax_over_numba'))} | {_fmt(r.get('jax_over_numpy'))} | {_fmt(j.get('compile_s'))} |")
     lines += ["", '??? note "The benchmark\'s own report"', "    ```text",
-              *("    " + line for line in done.stdout.strip().splitlines()), "    ```", "", stamp.markdown()]
+              *("    " + line for line in data["report"].splitlines()), "    ```", "", stamp_markdown(data["provenance"])]
     write_section(RESULTS / "benchmarks.md", "bench", "\n".join(lines))
-    save("bench", stamp, {"benchmark": b})
     print(f"results: wrote {RESULTS / 'benchmarks.md'}")
 
 
@@ -289,7 +335,7 @@ def _fmt(x) -> str:
     if x is None:
         return "n/a"
     if isinstance(x, float):
-        return f"{x:.3g}" if abs(x) < 1e4 else f"{x:.3g}".replace("e+0", "e").replace("e+", "e")
+        return f"{x:.3g}".replace("e+0", "e").replace("e+", "e")
     return str(x)
 
 
@@ -302,14 +348,19 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=64, help="Monte Carlo seeds of the fixed-step and sampled columns")
     p.add_argument("--converged-seeds", type=int, default=0, help="Monte Carlo seeds of the converged column")
     p.set_defaults(fn=table2)
-    p = sub.add_parser("tuning", help="the held-out table of `jaxusv tune` run directories")
-    p.add_argument("runs", nargs="+")
+    p = sub.add_parser("tuning", help="held-out results of `jaxusv tune` on the tuning sweeps")
+    p.add_argument("--sweeps", nargs="+", default=["sweeps/tune_nttc_waves.toml", "sweeps/tune_rc_waves.toml"])
+    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="a change applied to every sweep (repeatable), e.g. tuning.iterations=5")
     p.set_defaults(fn=tuning)
     p = sub.add_parser("bench", help="throughput against the NumPy and Numba peers")
     p.add_argument("--t-final", type=float, default=2.0)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batches", type=int, nargs="+", default=[256, 1024])
     p.set_defaults(fn=bench)
+    p = sub.add_parser("render", help="re-render a page's section from docs/results/data/NAME.json")
+    p.add_argument("name", choices=("table2", "tuning", "bench"))
+    p.set_defaults(fn=render)
     args = ap.parse_args(argv)
     args.fn(args)
     return 0
