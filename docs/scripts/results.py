@@ -278,10 +278,16 @@ def render_tuning(data: dict) -> None:
             f"{held.get('n') or 0} × {held.get('horizon') or 0:g} s",
             f"{mode}, RK4 at {m['dt'] * 1e3:g} ms: **{conv}**", r.get("status", "?"),
             _pct(paired.get("tuned", {}).get("cost")), _pct(paired.get("random_search", {}).get("cost")),
-            " / ".join(f"{summ[k]['in_region_fraction_after_entry']:.2f}" if k in summ else "n/a"
-                       for k in ("initial", "tuned")),
+            " / ".join(_num(summ.get(k, {}).get("in_region_fraction_after_entry")) for k in ("initial", "tuned")),
         ])
-    lines = ["| sweep | law | gradient mode (estimators used) | training: iterations × samples, horizon | held-out | "
+    changed = sorted({c for cmd in data["provenance"]["commands"] for c in shlex.split(cmd)[1:]
+                      if "=" in c and c.startswith("tuning.")})
+    lines = []
+    if changed:
+        lines += ['!!! warning "Shortened run"', "    The sweeps ran with " + ", ".join(f"`{c}`" for c in changed)
+                  + ", not their own settings: these numbers show the pipeline at a size this machine affords, "
+                  "not the tuning result of the full sweeps (that one is below, archived).", ""]
+    lines += ["| sweep | law | gradient mode (estimators used) | training: iterations × samples, horizon | held-out | "
              "integration | status | held-out cost, tuned vs initial | random search vs initial | "
              "in-region fraction after entry, initial / tuned |", "|---|---|---|---|---|---|---|---|---|---|"]
     lines += ["| " + " | ".join(map(str, row)) + " |" for row in rows]
@@ -329,6 +335,11 @@ def render_bench(data: dict) -> None:
               *("    " + line for line in data["report"].splitlines()), "    ```", "", stamp_markdown(data["provenance"])]
     write_section(RESULTS / "benchmarks.md", "bench", "\n".join(lines))
     print(f"results: wrote {RESULTS / 'benchmarks.md'}")
+
+
+def _num(x, digits=2) -> str:
+    """A number, or "n/a" for a missing or NaN one (JSON writes NaN as null)."""
+    return "n/a" if x is None or x != x else f"{x:.{digits}f}"
 
 
 def _fmt(x) -> str:

@@ -26,7 +26,7 @@ def _arguments(p, common) -> None:
     p.add_argument("--levels", type=int, help=f"step sizes of the study, dt/2^j (default {FULL.levels}; quick {QUICK.levels})")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0, as sweeps/paper_waves.toml)")
     p.add_argument("--jobs", type=int, help="worker threads (default min(2, CPUs))")
-    p.add_argument("--gallery", metavar="DIR", help="also write the README gallery figures, small, into DIR (e.g. docs)")
+    p.add_argument("--gallery", metavar="DIR", help="also write the documentation's gallery figures, small, into DIR (e.g. docs)")
     p.add_argument("--rewrite", action="store_true",
                    help=f"only regenerate figures and reports of --out from its runs/{CACHE} (no simulation)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

@@ -171,7 +171,7 @@ def table2_md(t2: dict, cfg: Config) -> str:
               for a, b in zip(d["mc_seed0_rms_tau"], d["single_seed"]))
     L += ["", f"Monte Carlo engine: {', '.join(sorted({e['engine'] for e in t2['modes'].values()}))}. Its trajectory 0 "
           f"has the single run's sea but runs vmapped; the saturated law amplifies last-bit differences, so its RMS "
-          f"differs from the single run's by up to {100 * dev:.2f} % (docs/ARCHITECTURE.md, lane width).", ""]
+          f"differs from the single run's by up to {100 * dev:.2f} % (docs/development/architecture.md, lane width).", ""]
     return "\n".join(L)
 
 
