@@ -263,7 +263,8 @@ def tuning(args) -> None:
 
 
 def render_tuning(data: dict) -> None:
-    rows = []
+    """The tuning section of ``docs/results/tuning.md``: one column per sweep."""
+    fields = {}
     for name, r in data["runs"].items():
         m, tun, held = r["mode"], r["tuning"], r["held_out"]
         mode = m["sampling"] + (f" {1 / m['period']:g} Hz" if m.get("period") else "")
@@ -271,15 +272,23 @@ def render_tuning(data: dict) -> None:
             mode += f", lag T = {m['lag']} s"
         conv = (r.get("convergence") or {}).get("status") or "not checked"
         summ, paired = held.get("summary", {}), held.get("paired", {})
-        rows.append([
-            f"`{name}`", m["law"].upper(),
-            m["gradient"] + " (" + ", ".join(f"{k} {v}" for k, v in m["estimators"].items()) + ")",
-            f"{r['iterations']} × {tun.get('seeds_per_iteration')}, {m['horizon']:g} s",
-            f"{held.get('n') or 0} × {held.get('horizon') or 0:g} s",
-            f"{mode}, RK4 at {m['dt'] * 1e3:g} ms: **{conv}**", r.get("status", "?"),
-            _pct(paired.get("tuned", {}).get("cost")), _pct(paired.get("random_search", {}).get("cost")),
-            " / ".join(_num(summ.get(k, {}).get("in_region_fraction_after_entry")) for k in ("initial", "tuned")),
-        ])
+        fields[f"`{name}`"] = {
+            "law": m["law"].upper(),
+            "gradient mode (estimators used)": m["gradient"] + " (" + ", ".join(
+                f"{k} {v}" for k, v in m["estimators"].items()) + ")",
+            "training: iterations × samples, horizon": f"{r['iterations']} × {tun.get('seeds_per_iteration')}, "
+                                                      f"{m['horizon']:g} s",
+            "held-out trajectories × horizon": f"{held.get('n') or 0} × {held.get('horizon') or 0:g} s",
+            "integration": f"{mode}, RK4 at {m['dt'] * 1e3:g} ms: **{conv}**",
+            "status": r.get("status", "?"),
+            "held-out cost, tuned vs initial": _pct(paired.get("tuned", {}).get("cost")),
+            "held-out cost, random search vs initial": _pct(paired.get("random_search", {}).get("cost")),
+            "in-region fraction after entry, initial / tuned": " / ".join(
+                _num(summ.get(k, {}).get("in_region_fraction_after_entry")) for k in ("initial", "tuned")),
+            "entered the region, initial / tuned": " / ".join(
+                f"{summ[k]['entered']} of {held.get('n')}" if k in summ else "n/a" for k in ("initial", "tuned")),
+        }
+    names = list(fields)
     changed = sorted({c for cmd in data["provenance"]["commands"] for c in shlex.split(cmd)[1:]
                       if "=" in c and c.startswith("tuning.")})
     lines = []
@@ -287,14 +296,13 @@ def render_tuning(data: dict) -> None:
         lines += ['!!! warning "Shortened run"', "    The sweeps ran with " + ", ".join(f"`{c}`" for c in changed)
                   + ", not their own settings: these numbers show the pipeline at a size this machine affords, "
                   "not the tuning result of the full sweeps (that one is below, archived).", ""]
-    lines += ["| sweep | law | gradient mode (estimators used) | training: iterations × samples, horizon | held-out | "
-             "integration | status | held-out cost, tuned vs initial | random search vs initial | "
-             "in-region fraction after entry, initial / tuned |", "|---|---|---|---|---|---|---|---|---|---|"]
-    lines += ["| " + " | ".join(map(str, row)) + " |" for row in rows]
+    lines += ["| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for row in fields[names[0]]:
+        lines.append(f"| {row} | " + " | ".join(fields[n][row] for n in names) + " |")
     lines += ["", "Costs are paired relative differences over the held-out trajectories with 95 % CIs; *initial* is "
-              "the sweep's configured gains. *not checked*: the sampled law, whose run does not check convergence "
-              "(halving dt moves its Monte Carlo means by less than their CIs: "
-              "[step-size convergence](convergence.md)).", "", stamp_markdown(data["provenance"])]
+              "the sweep's configured gains; n/a: no trajectory entered the region. *not checked*: the sampled "
+              "law, whose run does not check convergence (halving dt moves its Monte Carlo means by less than "
+              "their CIs: [step-size convergence](convergence.md)).", "", stamp_markdown(data["provenance"])]
     write_section(RESULTS / "tuning.md", "tuning", "\n".join(lines))
     print(f"results: wrote {RESULTS / 'tuning.md'}")
 
