@@ -158,6 +158,7 @@ def _mode_label(summary_mode: dict, convergence: dict) -> str:
 def table2(args) -> None:
     stamp = Stamp(args.work)
     work = Path(args.work or tempfile.mkdtemp(prefix="jaxusv-table2-"))
+    work.mkdir(parents=True, exist_ok=True)
     stamp.work = str(work)
     horizon = ["simulation.t_final=" + repr(float(args.t_final))]
     data = {"t_final": args.t_final, "columns": {}}
@@ -245,6 +246,7 @@ def _pct(p) -> str:
 def tuning(args) -> None:
     stamp = Stamp(args.work)
     work = Path(args.work or tempfile.mkdtemp(prefix="jaxusv-tuning-"))
+    work.mkdir(parents=True, exist_ok=True)
     stamp.work = str(work)
     runs = {}
     for sweep in args.sweeps:
@@ -312,6 +314,7 @@ def render_tuning(data: dict) -> None:
 def bench(args) -> None:
     stamp = Stamp(args.work)
     work = Path(args.work or tempfile.mkdtemp(prefix="jaxusv-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
     stamp.work = str(work)
     out = work / "bench.json"
     opts = ["--batch", *map(str, args.batches), "--t-final", repr(float(args.t_final)), "--repeats", str(args.repeats),
