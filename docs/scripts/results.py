@@ -63,7 +63,7 @@ class Stamp:
     def __init__(self, work: Path | None = None):
         self.date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
         self.commit = _git("rev-parse", "--short", "HEAD") or "unknown"
-        self.uncommitted = [line[3:] for line in _git("status", "--porcelain", "--untracked-files=no").splitlines()]
+        self.uncommitted = _git("diff", "--name-only", "HEAD").splitlines()  # tracked files that differ
         self.machine = f"{cpu_model()}, {os.cpu_count()} cores"
         self.load_start = load()
         self.load_end = None
