@@ -23,7 +23,8 @@ def test_simulate_writes_summary_and_trajectories(tmp_path, paper_waves_path, ca
         assert k in traj, k
     assert len(traj["rms_tau"]) == 3 and traj["diverged"] is False  # 2 s of the Table 2 approach stays finite
     assert summary["mode"] == {"sampling": "continuous", "dt": 0.005, "period": None, "precision": "float64", "law": "rc",
-                               "integrator": "adaptive"}  # the default "auto" in continuous mode without lag (R15)
+                               "law_origin": "builtin", "integrator": "adaptive", "pair": "dopri5", "rtol": 1e-10,
+                               "atol": 1e-10, "max_substeps": 100_000}  # "auto" in continuous mode without lag (R15)
     conv = summary["convergence"]
     assert conv["status"] == "converged" and conv["steps_accepted"] > 400 and conv["intervals_capped"] == 0
     for k in ("package", "version", "jax", "numpy", "device", "seeds"):
