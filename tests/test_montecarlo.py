@@ -613,3 +613,53 @@ def test_gain_set_description_names_the_law_it_ran_under():
     gs = mc.GainSet(0, "controller", {}, None, {"law": "nttc", "eps": 5.0}, None)
     assert gs.describe("rc")["controller"]["law"] == "rc"
     assert gs.describe()["controller"]["law"] == "nttc"
+
+
+# --------------------------------------------------------------------------- gain sets of a user law
+
+def _pid_law():
+    import jaxusv
+
+    def pid(params, ctx, t, eta, nu, z):
+        e = eta - ctx.eta0(t, eta)
+        return -(params["kp"] * e + params["kd"] * nu + params["ki"] * z), e
+    return jaxusv.Law("pid", pid, params={"kp": jnp.array([4.0, 4.0, 2.0]), "kd": jnp.array([8.0, 8.0, 2.0]),
+                                          "ki": 0.1}, state=jnp.zeros(3))
+
+
+def test_gain_sets_of_a_user_law_take_its_param_names():
+    """[montecarlo] gains tables and the grid name a user law's params; each set is the law's
+    defaults with its values, shapes checked; the set's describe() says them."""
+    law = _pid_law()
+    cfg = cfg_with({"gains": [{"ki": 0.5}], "grid": {"kd": [[6.0, 6.0, 2.0], [10.0, 10.0, 2.0]]}})
+    plan = mc.make_plan(cfg, law=law)
+    assert [lp.law for lp in plan.laws] == ["pid"] and plan.laws[0].shape == (3, 1, 1, 1)
+    sets = plan.laws[0].gain_sets
+    np.testing.assert_array_equal(sets[0].gains["ki"], 0.5)
+    np.testing.assert_array_equal(sets[0].gains["kd"], [8.0, 8.0, 2.0])
+    np.testing.assert_array_equal(sets[2].gains["kd"], [10.0, 10.0, 2.0])
+    assert sets[2].describe("pid")["controller"]["params"]["kd"] == [10.0, 10.0, 2.0]
+    stacked = mc.tables(plan, plan.laws[0]).gains
+    assert stacked["kd"].shape == (3, 3) and stacked["ki"].shape == (3,)
+    assert plan.fingerprint != mc.make_plan(cfg, law=law.with_params(ki=0.2)).fingerprint
+
+
+@pytest.mark.parametrize("table, start", [
+    ({"grid": {"kd": [[1.0, 2.0]]}}, "montecarlo.grid.kd[0]: law 'pid': param 'kd' must be finite numbers of shape (3,)"),
+    ({"gains": [{"kq": 1.0}]}, "montecarlo.gains[0].kq: law 'pid' has no param 'kq'"),
+    ({"grid": {"law": ["rc"]}}, "montecarlo.grid.law: a gain set cannot name a law"),
+    ({"laws": ["rc"]}, "montecarlo.laws: ['rc'] cannot be run with the law 'pid'"),
+])
+def test_bad_gain_sets_of_a_user_law_name_the_key(table, start):
+    with pytest.raises(ConfigError) as e:
+        mc.make_plan(cfg_with(table), law=_pid_law())
+    assert str(e.value).startswith(start), str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_a_grid_over_a_name_no_builtin_law_has_waits_for_the_law():
+    """A config may carry a user law's grid (its law given in Python); run with a built-in law,
+    the name is refused in one line."""
+    cfg = cfg_with({"grid": {"kd": [[6.0, 6.0, 2.0]]}})
+    with pytest.raises(ConfigError, match=r"^montecarlo.grid.kd: not a gain-set key of law 'nttc'"):
+        mc.make_plan(cfg)
