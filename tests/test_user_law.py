@@ -15,7 +15,7 @@ import pytest
 import jaxusv
 from jaxusv import montecarlo
 from jaxusv.config import load_config
-from jaxusv.model.control import LawContext
+from jaxusv.model.law import LawContext, get_param, set_param
 from jaxusv.sim import convergence
 from jaxusv.sim.batch import batch_axes, keys_for, run_batch
 from jaxusv.sim.scenario import build
@@ -64,9 +64,9 @@ def _matrices(v, nu):
     return M, C, D
 
 
-def _region_error(ctx: LawContext, t, eta):
-    """(delta_eta, Xi_e) (docs/MODEL.md §2)."""
-    R, kp, L = ctx.region, ctx.gains.kp, ctx.region.scaling
+def _region_error(ctx: LawContext, g, t, eta):
+    """(delta_eta, Xi_e) (docs/MODEL.md §2); ``g``: the gains by name."""
+    R, kp, L = ctx.region, g["kp"], ctx.region.scaling
     d = eta - ctx.eta0(t, eta)
     d = d.at[2].set(_wrap(d[2]))
     dL = L * d
@@ -76,26 +76,45 @@ def _region_error(ctx: LawContext, t, eta):
     return d, jnp.array([a * dL[0], a * dL[1], b * dL[2]])
 
 
-def _nu_re(ctx, t, eta, nu):
+def _nu_re(ctx, g, t, eta, nu):
     """Eq. 12 with constant L; eta0_dot along (1, J nu)."""
     _, eta0_dot = jax.jvp(ctx.eta0, (t, eta), (jnp.ones_like(t), _J(eta[2]) @ nu))
-    _, xi = _region_error(ctx, t, eta)
-    return _J(eta[2]).T @ (eta0_dot - ctx.gains.eps * xi / ctx.region.scaling)
+    _, xi = _region_error(ctx, g, t, eta)
+    return _J(eta[2]).T @ (eta0_dot - g["eps"] * xi / ctx.region.scaling)
 
 
-def rc_law(ctx: LawContext, t, eta, nu, theta_hat):
-    """tau_RC = -J^T L Xi_e - beta r_e + Phi theta_hat + g, saturated (R6, R10); -Gamma Phi^T r_e."""
-    g_ = ctx.gains
-    nu_re, nu_re_dot = jax.jvp(lambda t_, e_: _nu_re(ctx, t_, e_, nu), (t, eta),
+def rc(params, ctx: LawContext, t, eta, nu, theta_hat):
+    """tau_RC = -J^T L Xi_e - beta r_e + Phi theta_hat + g, saturated at ctx.tau_max (R6, R10);
+    theta_hat_dot = -Gamma Phi^T r_e.  ``params``: kp, eps, beta, gamma by name."""
+    nu_re, nu_re_dot = jax.jvp(lambda t_, e_: _nu_re(ctx, params, t_, e_, nu), (t, eta),
                                (jnp.ones_like(t), _J(eta[2]) @ nu))  # R5
-    _, xi = _region_error(ctx, t, eta)
+    _, xi = _region_error(ctx, params, t, eta)
     r_e = nu - nu_re
     row = jnp.array([-jnp.abs(nu[2]) * nu_re[1], -nu_re[2], -jnp.abs(nu[1]) * nu_re[2], -jnp.abs(nu[2]) * nu_re[2]])
     Phi = jnp.zeros((3, 8)).at[1, :4].set(row).at[2, 4:].set(row)
     M, C, D = _matrices(ctx.vessel, nu)
     g = M @ nu_re_dot + C @ nu_re + D @ nu_re
-    tau = -_J(eta[2]).T @ (ctx.region.scaling * xi) - g_.beta * r_e + Phi @ theta_hat + g
-    return jnp.clip(tau, -g_.tau_max, g_.tau_max), -g_.gamma * (Phi.T @ r_e)
+    tau = -_J(eta[2]).T @ (ctx.region.scaling * xi) - params["beta"] * r_e + Phi @ theta_hat + g
+    return jnp.clip(tau, -ctx.tau_max, ctx.tau_max), -params["gamma"] * (Phi.T @ r_e)
+
+
+def rc_law(ctx: LawContext, t, eta, nu, theta_hat):
+    """The same RC as a ``law_fn`` (the config's gains in ``ctx.gains``)."""
+    return rc(ctx.gains._asdict(), ctx, t, eta, nu, theta_hat)
+
+
+#: RC as a user Law: its own params (the paper's gains) and theta_hat (8,) as its state.
+RC_LAW = jaxusv.Law("my_rc", rc, params={"kp": jnp.array([2.0, 2.0, 400.0]), "eps": 5.0,
+                                         "beta": jnp.array([10.0, 10.0, 1000.0]),
+                                         "gamma": jnp.array([7.5e-9, 2e-8, 4e-9, 1.5e-7, 1e-8, 1.5e-8, 1e-8, 1.5e-7])},
+                    state=jnp.zeros(8))
+
+
+def rc_for(cfg) -> jaxusv.Law:
+    """RC_LAW with the config's gains and initial theta_hat, as law = "rc" runs them."""
+    ctl = cfg.controller
+    return RC_LAW.with_params(kp=ctl.kp, eps=ctl.eps, beta=ctl.beta, gamma=ctl.gamma).with_state(
+        jaxusv.laws.config_theta_hat(cfg))
 
 
 # --------------------------------------------------------------------------- simulate
@@ -113,69 +132,73 @@ def _same_metrics(a: dict, b: dict, rtol=RTOL, atol=ATOL):
 @pytest.fixture(scope="module", params=list(MODES))
 def pair(request):
     changes = {**BASE, **MODES[request.param]}
-    return request.param, jaxusv.simulate(None, changes=changes), jaxusv.simulate(None, changes=changes, law_fn=rc_law)
+    cfg = load_config(None, changes)
+    return request.param, jaxusv.simulate(cfg), jaxusv.simulate(cfg, law=rc_for(cfg))
 
 
 def test_user_rc_reproduces_rc_through_simulate(pair):
-    mode, rc, user = pair
+    mode, rc_run, user = pair
     rtol, atol = TOLERANCES[mode]
-    assert (rc.law, user.law) == ("rc", "user")
-    _same_metrics(rc.metrics, user.metrics, rtol, atol)
-    for k in rc.record:
-        _close(rc.record[k], user.record[k], rtol, atol * 100)
-    assert np.ptp(rc.record["theta_hat"][0], axis=0).max() > 0  # the adaptation ran
+    assert (rc_run.law, user.law, user.law_origin) == ("rc", "my_rc", "python")
+    _same_metrics(rc_run.metrics, user.metrics, rtol, atol)
+    for k in rc_run.record:
+        _close(rc_run.record[k], user.record[k], rtol, atol * 100)
+    assert np.ptp(rc_run.record["theta_hat"][0], axis=0).max() > 0  # the adaptation ran
     if mode == "adaptive":
         assert user.metrics["steps_accepted"][0] > 0
 
 
-def test_user_law_runs_differ_when_the_law_differs():
-    """The same run with a detuned user law gives other numbers (the law is really used)."""
+def test_law_fn_reproduces_rc_and_differs_when_the_law_differs():
+    """The older law_fn form runs as law "user" with the config's gains in ctx.gains; a detuned
+    one gives other numbers (the law is really used)."""
     detuned = lambda ctx, t, eta, nu, th: rc_law(ctx._replace(gains=ctx.gains._replace(beta=2 * ctx.gains.beta)),
                                                  t, eta, nu, th)
     changes = {**BASE, **MODES["continuous"]}  # the rc run compiled for test_user_rc_reproduces_rc_through_simulate
     a = jaxusv.simulate(None, changes=changes)
+    user = jaxusv.simulate(None, changes=changes, law_fn=rc_law)
+    assert (user.law, user.law_origin) == ("user", "law_fn")
+    _same_metrics(a.metrics, user.metrics)
     b = jaxusv.simulate(None, changes=changes, law_fn=detuned)
     assert np.abs(a.metrics["rms_tau"] - b.metrics["rms_tau"]).max() > 1e-3
 
 
 # --------------------------------------------------------------------------- batch and gradients
 
-def _batch(cfg, law_fn=None):
-    s, p = build(cfg, record=False, law_fn=law_fn)
-    betas = np.stack([p.gains.beta, p.gains.beta * np.array([0.5, 2.0, 1.0])])
-    pb = p._replace(gains=p.gains._replace(beta=betas))
+def _batch(cfg, law=None):
+    s, p = build(cfg, record=False, law=law)
+    beta = get_param(p.gains, "beta")
+    pb = p._replace(gains=set_param(p.gains, "beta", np.stack([beta, beta * np.array([0.5, 2.0, 1.0])])))
     axes = batch_axes(pb, ("gains.beta",))
     return run_batch(s, axes, pb, keys_for(0, np.arange(2))).metrics
 
 
 def test_user_rc_reproduces_rc_through_the_batch():
     cfg = load_config(None, {**BASE, **MODES["continuous"]})
-    rc, user = _batch(cfg), _batch(cfg, rc_law)
-    _same_metrics(rc._asdict(), user._asdict())
-    assert not np.allclose(rc.rms_tau[0], rc.rms_tau[1])  # two different gain sets
+    builtin, user = _batch(cfg), _batch(cfg, rc_for(cfg))
+    _same_metrics(builtin._asdict(), user._asdict())
+    assert not np.allclose(builtin.rms_tau[0], builtin.rms_tau[1])  # two different gain sets
 
 
-def _cost(cfg, law_fn=None):
-    s, p = build(cfg, record=False, law_fn=law_fn)
+def _cost(cfg, law=None):
+    s, p = build(cfg, record=False, law=law)
 
     def cost(beta):
-        m = jaxusv.sim.rollout.rollout(s, p._replace(gains=p.gains._replace(beta=beta)), jax.random.key(0)).metrics
+        m = jaxusv.sim.rollout.rollout(s, p._replace(gains=set_param(p.gains, "beta", beta)), jax.random.key(0)).metrics
         return jnp.sum(m.rms_tau ** 2)
-    return cost, jnp.asarray(p.gains.beta)
+    return cost, jnp.asarray(get_param(p.gains, "beta"))
 
 
-def test_gradient_through_a_user_law():
-    """Reverse mode through the user law equals forward mode through the built-in RC
-    (one compilation each: a reverse pass compiles in ~80 s here)."""
+def test_reverse_gradient_through_a_user_law_matches_the_builtin():
+    """Reverse mode through the user Law's params equals reverse mode through the built-in
+    RC's gains (forward against reverse mode is tests/test_gradients.py's)."""
     cfg = load_config(None, {**BASE, "simulation.t_final": 0.5})
-    cost_user, beta = _cost(cfg, rc_law)
+    cost_user, beta = _cost(cfg, rc_for(cfg))
     cost_rc, _ = _cost(cfg)
     value, grad = jax.jit(jax.value_and_grad(cost_user))(beta)
-    direction = jnp.array([1.0, -2.0, 3.0])
-    value_rc, slope_rc = jax.jit(lambda b: jax.jvp(cost_rc, (b,), (direction,)))(beta)
+    value_rc, grad_rc = jax.jit(jax.value_and_grad(cost_rc))(beta)
     assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 0
     _close(value, value_rc)
-    _close(grad @ direction, slope_rc, rtol=1e-7, atol=1e-12)
+    _close(grad, grad_rc, rtol=1e-7, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- Monte Carlo
@@ -186,17 +209,29 @@ MC = {**BASE, "simulation.t_final": 2.0, "montecarlo.seeds": 2, "montecarlo.pert
 
 def test_user_rc_reproduces_rc_through_montecarlo(tmp_path, capsys):
     cfg = load_config(None, MC)
-    rc = montecarlo.run(cfg, tmp_path / "rc")
-    user = montecarlo.run(cfg, tmp_path / "user", law_fn=rc_law, quiet=False)
-    assert list(user.metrics) == ["user"] and user.summary["mode"]["laws"] == ["user"]
-    _same_metrics(rc.metrics["rc"], user.metrics["user"])
+    law = rc_for(cfg)
+    builtin = montecarlo.run(cfg, tmp_path / "rc")
+    user = montecarlo.run(cfg, tmp_path / "user", law=law, quiet=False)
+    assert list(user.metrics) == ["my_rc"] and user.summary["mode"]["laws"] == ["my_rc"]
+    assert user.summary["mode"]["law_origins"] == {"my_rc": "python"}
+    _same_metrics(builtin.metrics["rc"], user.metrics["my_rc"])
     # both record the convergence of their input metrics, and the user run printed it
-    assert user.summary["convergence"]["user"]["status"] == rc.summary["convergence"]["rc"]["status"]
-    assert convergence.format_status(user.summary["convergence"]["user"]) in capsys.readouterr().out
-    # a user law is not in the config: resuming without it (or with another) is refused, with it the run merges
-    with pytest.raises(jaxusv.io.OutputError, match="fingerprint"):
+    assert user.summary["convergence"]["my_rc"]["status"] == builtin.summary["convergence"]["rc"]["status"]
+    assert convergence.format_status(user.summary["convergence"]["my_rc"]) in capsys.readouterr().out
+    # a user law is not in the config: resuming without it, or with another, is refused naming it
+    with pytest.raises(jaxusv.io.OutputError, match=r"made with the user law 'my_rc' \(python\)"):
         montecarlo.run(None, tmp_path / "user", resume=True)
-    with pytest.raises(jaxusv.io.OutputError, match="fingerprint"):
+    with pytest.raises(jaxusv.io.OutputError, match=r"the law 'my_rc' \(python\) differs .*: its params"):
+        montecarlo.run(None, tmp_path / "user", resume=True, law=law.with_params(eps=2.0))
+    again = montecarlo.run(None, tmp_path / "user", resume=True, law=law)
+    _same_metrics(again.metrics["my_rc"], user.metrics["my_rc"], rtol=0, atol=0)
+
+
+def test_law_fn_runs_through_montecarlo_and_resumes_only_with_itself(tmp_path):
+    cfg = load_config(None, {**MC, "montecarlo.seeds": 1, "montecarlo.perturbations": 1})
+    user = montecarlo.run(cfg, tmp_path / "user", law_fn=rc_law)
+    assert list(user.metrics) == ["user"]
+    with pytest.raises(jaxusv.io.OutputError, match=r"the law 'user' \(law_fn\) differs .*: its code"):
         montecarlo.run(None, tmp_path / "user", resume=True, law_fn=lambda *a: rc_law(*a))
     again = montecarlo.run(None, tmp_path / "user", resume=True, law_fn=rc_law)
     _same_metrics(again.metrics["user"], user.metrics["user"], rtol=0, atol=0)
@@ -206,6 +241,8 @@ def test_montecarlo_user_law_refuses_laws_it_cannot_run(tmp_path):
     cfg = load_config(None, {**MC, "montecarlo.laws": ["rc", "nttc"]})
     with pytest.raises(jaxusv.config.ConfigError, match=r"^montecarlo.laws: .*law_fn"):
         montecarlo.make_plan(cfg, law_fn=rc_law)
+    with pytest.raises(jaxusv.config.ConfigError, match=r"^montecarlo.laws: .*'my_rc'"):
+        montecarlo.make_plan(cfg, law=RC_LAW)
 
 
 @pytest.mark.parametrize("changes, status", [
@@ -243,8 +280,11 @@ def test_a_bad_user_law_is_refused_before_anything_compiles(name):
         jaxusv.simulate(None, changes=BASE, law_fn=fn)
 
 
-def test_settings_law_name_goes_with_law_fn():
-    s, _ = build(load_config(None, BASE), law_fn=rc_law)
-    assert s.law == "user" and s.law_fn is rc_law
-    with pytest.raises(ValueError, match="law_fn"):
-        dataclasses.replace(s, law="rc")
+def test_settings_carry_the_law():
+    s, p = build(load_config(None, BASE), law_fn=rc_law)
+    assert s.law.name == "user" and s.law.fn.law_fn is rc_law
+    assert build(load_config(None, BASE), law_fn=rc_law)[0] == s  # one compiled program per law_fn
+    s2, p2 = build(load_config(None, BASE), law=RC_LAW)
+    assert s2.law == RC_LAW and s2.law == RC_LAW.with_params(eps=2.0)  # values are traced, not static
+    assert set(p2.gains) == {"kp", "eps", "beta", "gamma"}
+    assert dataclasses.replace(s, law="rc").law is jaxusv.RC
