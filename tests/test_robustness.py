@@ -343,3 +343,42 @@ def test_user_trajectory_with_wrong_output_is_named(name):
 def test_user_trajectory_that_fails_says_how_it_was_called():
     with pytest.raises(TypeError, match=r"^trajectory_fn: calling it as fn\(TrajectoryParams, t: \(\) float64"):
         jaxusv.simulate(None, changes=SHORT, trajectory_fn=lambda p, t, e: p.no_such_field)
+
+
+# --- non-finite under every integrator ---
+# A law whose outputs turn non-finite is a diverged trajectory under every integrator, frozen at
+# its last finite state.  RK4 (and the sampled mode, which steps RK4) sees it in the next state;
+# the adaptive loop rejects a non-finite attempt and shrinks the step, so it must say so when it
+# runs out of step instead of leaving the state untouched and reporting nothing.
+
+def _damping_law(ctx, t, eta, nu, theta_hat):
+    return 1.0 - 5.0 * nu, jnp.zeros(8)
+
+
+NONFINITE_LAWS = {
+    "tau NaN from the start": lambda ctx, t, eta, nu, th: (jnp.full(3, jnp.nan), jnp.zeros(8)),
+    "tau NaN after 0.2 s": lambda ctx, t, eta, nu, th: (
+        jnp.where(t > 0.2, jnp.nan, _damping_law(ctx, t, eta, nu, th)[0]), jnp.zeros(8)),
+    "theta_hat_dot inf after 0.2 s": lambda ctx, t, eta, nu, th: (
+        _damping_law(ctx, t, eta, nu, th)[0], jnp.where(t > 0.2, jnp.inf, 0.0) * jnp.ones(8)),
+}
+NONFINITE = {"simulation.t_final": 0.5, "simulation.record_every": 10, "simulation.integrator": "adaptive"}
+
+
+@pytest.mark.parametrize("pair,law", [("dopri5", name) for name in NONFINITE_LAWS]
+                         + [("bosh3", "tau NaN after 0.2 s")])
+def test_adaptive_flags_a_law_that_turns_non_finite(pair, law):
+    r = jaxusv.simulate(None, changes={**NONFINITE, "simulation.pair": pair}, law_fn=NONFINITE_LAWS[law])
+    assert bool(r.metrics["diverged"][0]), (pair, law)
+    for name in ("final_eta", "rms_tau", "max_abs_tau"):  # frozen at the last finite state
+        assert np.all(np.isfinite(r.metrics[name])), (name, r.metrics[name])
+    if "after" in law:  # the 0.2 s before the law failed were integrated
+        assert int(r.metrics["steps_accepted"][0]) > 0 and float(r.metrics["rms_tau"][0].max()) > 0
+
+
+def test_adaptive_and_rk4_agree_on_a_law_that_turns_nan():
+    """The same law, the same verdict, whichever integrator ran it."""
+    law = NONFINITE_LAWS["tau NaN after 0.2 s"]
+    verdicts = {integ: bool(jaxusv.simulate(None, changes={**NONFINITE, "simulation.integrator": integ},
+                                            law_fn=law).metrics["diverged"][0]) for integ in ("rk4", "adaptive")}
+    assert verdicts == {"rk4": True, "adaptive": True}, verdicts

@@ -156,6 +156,7 @@ class _Loop(NamedTuple):
     acc: mt.Accumulator
     done: jnp.ndarray     # () bool
     tries: jnp.ndarray    # () int32, attempts in this interval
+    finite: jnp.ndarray   # () bool, the last attempt's solution, error and integrals were finite
 
 
 def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Stepper, acc,
@@ -165,7 +166,9 @@ def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Step
     ``accumulate(acc, t, h, aux, integrals) -> acc`` adds one accepted substep starting
     at t (``aux`` = f's aux there).  ``skip`` (bool scalar): leave x as it is (a diverged
     lane).  The loop also stops when the step falls below 1e-12 dt (no progress; counted
-    as capped).  Returns (x(t0 + dt), stepper, acc, tries)."""
+    as capped).  An attempt whose error norm or integrals are not finite is rejected; if the
+    loop stops short after one, the returned state is NaN (a diverged trajectory for the
+    caller, as under RK4).  Returns (x(t0 + dt), stepper, acc, tries)."""
     dtype = jnp.result_type(t0)
     dt = jnp.asarray(dt, dtype)
     inv_k = 1.0 / tab.k
@@ -177,7 +180,10 @@ def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Step
         t = t0 + c.elapsed
         x_new, err, (k_new, aux_new), integrals = attempt(tab, f, t, c.x, h, c.k1, c.aux1)
         e = _error_norm(c.x, x_new, err, ctl)
-        ok = e <= 1.0  # False for NaN
+        # A non-finite attempt (the law's outputs, the new state or its integrals) is rejected
+        # like a too-large step; the interval reports it if no smaller step is finite either.
+        finite = jnp.isfinite(e) & jnp.isfinite(sum(integrals[0]) + integrals[1])
+        ok = (e <= 1.0) & finite  # e <= 1 is False for NaN
         # The step sizes carry no derivative: gradients are those of the discrete solution.
         e_safe = jax.lax.stop_gradient(jnp.maximum(jnp.where(jnp.isfinite(e), e, 1e10), 1e-10))
         grow = ctl.safety * e_safe ** (-(ctl.pcoeff + ctl.icoeff) * inv_k) * c.step.err_prev ** (ctl.pcoeff * inv_k)
@@ -192,11 +198,11 @@ def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Step
                                rejected=c.step.rejected + (~ok).astype(jnp.int32))
         return _Loop(jnp.where(ok, jnp.where(clip, dt, c.elapsed + h), c.elapsed), sel(x_new, c.x),
                      sel(k_new, c.k1), sel(aux_new, c.aux1), step, sel(acc_new, c.acc),
-                     ok & clip, c.tries + 1)
+                     ok & clip, c.tries + 1, finite)
 
     k1, aux1 = f(t0, x)
     skip = jnp.asarray(skip)
-    init = _Loop(jnp.zeros((), dtype), x, k1, aux1, step, acc, skip, jnp.zeros((), jnp.int32))
+    init = _Loop(jnp.zeros((), dtype), x, k1, aux1, step, acc, skip, jnp.zeros((), jnp.int32), jnp.array(True))
     h_min = 1e-12 * dt
     stop = lambda c: c.done | (c.step.h < h_min)
     if differentiable:
@@ -208,4 +214,8 @@ def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Step
     else:
         out = jax.lax.while_loop(lambda c: ~stop(c) & (c.tries < ctl.max_substeps), body, init)
     step = out.step._replace(capped=out.step.capped + (~out.done).astype(jnp.int32))
-    return out.x, step, out.acc, out.tries
+    # Stopped short on a non-finite attempt: the state is returned non-finite, so the caller's
+    # divergence check sees it (as it sees RK4's) and freezes the trajectory at x(t0).
+    failed = ~out.done & ~out.finite
+    x_out = jax.tree_util.tree_map(lambda v: jnp.where(failed, jnp.asarray(jnp.nan, v.dtype), v), out.x)
+    return x_out, step, out.acc, out.tries
