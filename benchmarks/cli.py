@@ -21,7 +21,12 @@ def check(args) -> None:
                     ("--grad-t-final", args.grad_t_final), *(("--horizons", h) for h in args.horizons or ())):
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ConfigError(f"{flag}: must be a finite number of seconds > 0, got {v!r}", key=flag)
+    sweep_t = getattr(args, "lane_sweep_t_final", None)
+    if sweep_t is not None and not (math.isfinite(sweep_t) and sweep_t > 0):
+        raise ConfigError(f"--lane-sweep-t-final: must be a finite number of seconds > 0, got {sweep_t!r}",
+                          key="--lane-sweep-t-final")
     for flag, v in (("--repeats", args.repeats), ("--grad-batch", args.grad_batch),
+                    *(("--lane-sweep", w) for w in getattr(args, "lane_sweep", None) or ()),
                     ("--numba-threads", args.numba_threads), *(("--batch", b) for b in args.batch)):
         if v is not None and v < 1:
             raise ConfigError(f"{flag}: must be >= 1, got {v!r}", key=flag)
@@ -39,6 +44,15 @@ def run(args) -> int:
     check(args)
     changes = parse_assignments(args.changes)
     cfg = load_config(args.config, changes) if args.config else table2_config(changes)
+    progress = None if args.quiet else (lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True))
+    if args.lane_sweep:
+        from .lanes import format_sweep, sweep
+
+        res = sweep(cfg, args.lane_sweep, args.lane_sweep_t_final, repeats=args.repeats, progress=progress)
+        print(format_sweep(res))
+        if args.json:
+            write_json(args.json, res)
+        return 0
     if cfg.simulation.integrator == "auto":  # what "auto" would pick in continuous mode is not the peers' kernel
         cfg = cfg.updated(FIXED_STEP)
     if cfg.integrator() != "rk4":
@@ -49,7 +63,6 @@ def run(args) -> int:
     if args.plots and horizons is None and not args.quick:
         T = t_final or cfg.simulation.t_final
         horizons = [T / 4, T / 2, T]
-    progress = None if args.quiet else (lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True))
     res = run_bench(cfg, batches=args.batch, t_final=t_final, repeats=args.repeats, precision=args.precision,
                     quick=args.quick, numpy=not args.no_numpy, numba=not args.no_numba,
                     grad=False if args.no_grad else args.grad,

@@ -1,20 +1,34 @@
-"""Converged continuous mode (R15) against today's 5 ms fixed-step RK4: same process,
-same seeds, same vmapped batch.
+"""The converged continuous mode (R15) of jaxusv against its Numba Dormand-Prince peer
+(:mod:`benchmarks.numba_dopri5`: same model, pair, tolerances, PI controller, hold grid and
+wave noise), and against the 5 ms fixed step, in one process on one machine.
 
-    python -m benchmarks.converged --seeds 64 --law nttc --t-final 200 [--out converged.json]
+    python -m benchmarks.converged                       # the full sizes below (an hour on 2 cores)
+    python -m benchmarks.converged --single-t-final 10 --seeds 64 --horizons 10 --no-fixed
+    python -m benchmarks.converged --fixed-only --seeds 8 --t-final 200   # adaptive / 5 ms RK4 only
 
-Reports, per integrator: compile time (separate), wall time of the batch, accepted and
-rejected steps per trajectory, rejected fraction, lockstep waste (a vmapped while loop
-runs every lane until the slowest is done: 1 - attempts the lanes needed / attempts the
-batch ran), vector-field evaluations per trajectory, the mean RMS tau, and the cost
-ratio adaptive / fixed step.
+Reported, each row the same trajectories on both sides (trajectory i has jaxusv's wave key
+i of seed 0; the peer computes the same normals):
 
-Measured (shared 2-core x86-64 CPU, load 10-14, NTTC, 8 seeds, 200 s, same process):
-rtol = atol = 1e-10 (default): 1.85e6 accepted + 0.41e6 rejected steps per trajectory
-(18 % rejected), lockstep waste 5.4 %, 99 s vs 0.80 s for the 5 ms fixed step: 124x;
-rtol = atol = 1e-9: 1.22e6 + 0.27e6, 142 s vs 1.52 s in a noisier minute (94x).
-The issue's target (20x) is not met: the fast mode needs ~85x the vector-field
-evaluations of the 5 ms run (1.36e7 vs 1.6e5 per trajectory) at 1e-10.
+* **single trajectory** (``--single-t-final``, default 200 s): ``jaxusv.simulate``'s compiled
+  rollout (record on, as ``simulate`` runs it) against the peer's one-thread loop; wall,
+  compile (apart), the jaxusv / peer ratio;
+* **batched** (``--seeds`` x ``--horizons``, default 64 and 256 seeds, 10 s and 200 s):
+  jaxusv's vmapped batch (``--lane`` trajectories a lane group, default all, the batch
+  split over the CPU devices as the Monte Carlo engine does) against the peer's ``prange``
+  over trajectories; wall, process CPU seconds, trajectories per CPU second (throughput
+  per core) and the jaxusv / peer ratio of it;
+* per row: vector-field evaluations per trajectory (6 a Dormand-Prince attempt + 1 at each
+  hold point), CPU ns per evaluation, lockstep waste (1 - attempts the lanes needed /
+  attempts the batch ran; 0 for the peer's independent loops), accepted / rejected steps,
+  and the RMS agreement: max over trajectories and components of |rms_tau jaxusv - rms_tau
+  peer| / rms_tau peer.  The fast mode chatters (saturated bang-bang), so two float64
+  implementations of the same step sequence drift apart by rounding and resolve a few
+  switches differently: agreement is at the 1e-6 level, not 1e-12;
+* ``--fixed`` (default on): the adaptive run against 5 ms RK4 on ``--fixed-seeds`` seeds over
+  ``--t-final`` (the cost of convergence, :func:`measure`).
+
+Targets (reported, never asserted): single trajectory within 2x the peer; batched
+throughput per core at least the peer's.
 """
 from __future__ import annotations
 
@@ -23,12 +37,21 @@ import dataclasses
 import json
 import os
 import platform
+import statistics
 import time
 
 from jaxusv import xla_flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENARIO = os.path.join(ROOT, "sweeps", "paper_waves.toml")
+TARGETS = {"single_vs_peer": 2.0, "batched_per_core_vs_peer": 1.0}
+
+
+def _config(law: str, t_final: float, changes=None):
+    from jaxusv.config import load_config
+
+    return load_config(SCENARIO, {"controller.law": law, "simulation.t_final": t_final,
+                                  "simulation.integrator": "adaptive", **(changes or {})})
 
 
 def _run(settings, params, keys, axes, repeat: int):
@@ -50,17 +73,17 @@ def _run(settings, params, keys, axes, repeat: int):
 
 def measure(law: str, seeds: int, t_final: float, rtol: float, atol: float, pair: str, seed: int = 0,
             repeat: int = 5) -> dict:
-    """The fixed-step run is timed ``repeat`` times (best kept: it is short and a shared
-    machine's noise would dominate it), the adaptive run once."""
+    """Adaptive against 5 ms fixed-step RK4, same vmapped batch.  The fixed-step run is timed
+    ``repeat`` times (best kept: it is short and a shared machine's noise would dominate
+    it), the adaptive run once."""
     import jax
     import numpy as np
 
-    from jaxusv.config import load_config
     from jaxusv.sim.adaptive import PAIRS
     from jaxusv.sim.batch import keys_for, shared_axes
     from jaxusv.sim.scenario import build
 
-    cfg = load_config(SCENARIO, {"controller.law": law, "simulation.t_final": t_final, "simulation.seed": seed})
+    cfg = _config(law, t_final, {"simulation.seed": seed})
     s, p = build(cfg, record=False)
     keys, axes = keys_for(seed, np.arange(seeds)), shared_axes(p)
     n = s.n_steps
@@ -84,10 +107,210 @@ def measure(law: str, seeds: int, t_final: float, rtol: float, atol: float, pair
             row.update(lockstep_waste=0.0, evaluations=4.0 * n)
         rows[name] = row
     fixed, adapt = rows["rk4 dt=5ms"], rows["adaptive"]
-    return {"device": f"{jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
-                      f"{xla_flags.cores()} cores)",
-            "law": law, "seeds": seeds, "t_final": t_final, "pair": pair, "rtol": rtol, "atol": atol,
-            "rows": rows, "cost_ratio": adapt["wall_s"] / fixed["wall_s"]}
+    return {"device": _device(), "law": law, "seeds": seeds, "t_final": t_final, "pair": pair, "rtol": rtol,
+            "atol": atol, "rows": rows, "cost_ratio": adapt["wall_s"] / fixed["wall_s"]}
+
+
+def _device() -> str:
+    import jax
+
+    from .machine import cpu_info
+
+    return f"{jax.devices()[0].device_kind} ({cpu_info()['model']}, {xla_flags.cores()} cores)"
+
+
+def _evaluations(acc, rej, n_steps):
+    """Vector-field evaluations per trajectory: 6 new stages an attempt (FSAL) + k1 at each hold point."""
+    return 6.0 * (acc + rej) + n_steps
+
+
+def _agreement(a, b) -> float:
+    """max |a - b| / |b| over trajectories and components (NaN-safe: NaN where either is)."""
+    import numpy as np
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
+
+
+def jax_single(law: str, t_final: float, repeat: int, record: bool = True) -> dict:
+    """One trajectory as ``jaxusv.simulate`` runs it (``run_one``, record on); trajectory 0 of seed 0."""
+    import jax
+    import numpy as np
+
+    from jaxusv.sim.scenario import build
+    from jaxusv.sim.simulate import run_one, trajectory_key
+
+    s, p = build(_config(law, t_final), record=record)
+    key = trajectory_key(0, 0)
+    t0 = time.perf_counter()
+    compiled = run_one.lower(s, p, key).compile()
+    compile_s = time.perf_counter() - t0
+    walls, cpus = [], []
+    for _ in range(repeat):
+        c0, w0 = time.process_time(), time.perf_counter()
+        out = jax.block_until_ready(compiled(p, key))
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    m = out.metrics
+    acc, rej = float(m.steps_accepted), float(m.steps_rejected)
+    return {"compile_s": compile_s, "wall_s": statistics.median(walls), "walls": walls,
+            "cpu_s": statistics.median(cpus), "steps_accepted": acc, "steps_rejected": rej,
+            "evaluations": _evaluations(acc, rej, s.n_steps), "lockstep_waste": 0.0,
+            "rms_tau": np.asarray(m.rms_tau)[None].tolist(), "diverged": int(m.diverged),
+            "intervals_capped": int(m.intervals_capped)}
+
+
+def jax_batched(law: str, t_final: float, seeds: int, repeat: int, lane: int | None = None) -> dict:
+    """``seeds`` trajectories through the Monte Carlo engine's kernel: vmapped lanes of
+    ``lane`` trajectories (default: the whole batch over the CPU devices), the batch split
+    over the local devices; wall and process CPU time of the run (compile apart)."""
+    import jax
+    import numpy as np
+
+    from jaxusv.sim.batch import keys_for, shard, shared_axes
+    from jaxusv.sim.rollout import rollout
+    from jaxusv.sim.scenario import build
+
+    s, p = build(_config(law, t_final), record=False)
+    s = dataclasses.replace(s, lane_axis="lanes")
+    keys = keys_for(0, np.arange(seeds))
+    n_dev = len(jax.local_devices())
+    per_dev = -(-seeds // n_dev)
+    lane = min(lane or per_dev, per_dev)
+    one = jax.vmap(lambda q, k: rollout(s, q, k), in_axes=(shared_axes(p), 0), axis_name="lanes")
+    # lane groups of ``lane`` trajectories run one after the other (lax.map) on each device
+    groups = -(-seeds // lane)
+    f = jax.jit(lambda q, ks: jax.lax.map(lambda kk: one(q, kk), ks))
+    pad = groups * lane - seeds
+    ks = keys if not pad else jax.numpy.concatenate([keys, keys[:pad]])
+    ks = ks.reshape((groups, lane) + ks.shape[1:])
+    if groups % n_dev == 0 and n_dev > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec as PS
+
+        mesh = Mesh(np.array(jax.local_devices()), ("batch",))
+        p = jax.device_put(p, NamedSharding(mesh, PS()))
+        ks = jax.device_put(ks, NamedSharding(mesh, PS("batch")))
+    t0 = time.perf_counter()
+    compiled = f.lower(p, ks).compile()
+    compile_s = time.perf_counter() - t0
+    walls, cpus = [], []
+    for _ in range(repeat):
+        c0, w0 = time.process_time(), time.perf_counter()
+        out = jax.block_until_ready(compiled(p, ks))
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    m = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((groups * lane,) + x.shape[2:])[:seeds], out.metrics)
+    ran = np.asarray(out.final.stepper.lockstep).reshape(groups, lane)[:, 0]  # per lane group
+    acc, rej = np.asarray(m.steps_accepted, float), np.asarray(m.steps_rejected, float)
+    needed = (acc + rej).sum()
+    return {"compile_s": compile_s, "wall_s": statistics.median(walls), "walls": walls,
+            "cpu_s": statistics.median(cpus), "lane": lane, "devices": n_dev,
+            "steps_accepted": float(acc.mean()), "steps_rejected": float(rej.mean()),
+            "evaluations": float(_evaluations(acc, rej, s.n_steps).mean()),
+            "lockstep_waste": float(1.0 - needed / (ran.sum() * lane)),
+            "rms_tau": np.asarray(m.rms_tau).tolist(), "diverged": int(np.sum(m.diverged)),
+            "intervals_capped": int(np.sum(m.intervals_capped))}
+
+
+def peer(mod, law: str, t_final: float, seeds: int, repeat: int, parallel: bool, threads=None) -> dict:
+    """The Numba Dopri5 peer on the same trajectories: ``parallel`` (prange) or one thread."""
+    import numpy as np
+
+    cfg = _config(law, t_final)
+    walls, cpus = [], []
+    for _ in range(repeat):
+        r = mod.run(cfg, seeds, seed=0, parallel=parallel, threads=threads)
+        walls.append(r["wall_s"])
+        cpus.append(r["cpu_s"])
+    m = r["metrics"]
+    acc, rej = np.asarray(m["steps_accepted"]), np.asarray(m["steps_rejected"])
+    return {"wall_s": statistics.median(walls), "walls": walls, "cpu_s": statistics.median(cpus),
+            "threads": r["threads"], "steps_accepted": float(acc.mean()), "steps_rejected": float(rej.mean()),
+            "evaluations": float(_evaluations(acc, rej, r["n_steps"]).mean()), "lockstep_waste": 0.0,
+            "rms_tau": np.asarray(m["rms_tau"]).tolist(), "diverged": int(np.sum(m["diverged"])),
+            "intervals_capped": int(np.sum(m["intervals_capped"]))}
+
+
+def _pair_row(kind, t_final, seeds, j, nb) -> dict:
+    row = {"kind": kind, "t_final": t_final, "seeds": seeds, "jaxusv": j, "numba": nb,
+           "rms_agreement": _agreement(j["rms_tau"], nb["rms_tau"])}
+    for side in (j, nb):
+        side["cpu_ns_per_evaluation"] = side["cpu_s"] / (seeds * side["evaluations"]) * 1e9
+        side["trajectories_per_cpu_s"] = seeds / side["cpu_s"]
+    row["wall_ratio"] = j["wall_s"] / nb["wall_s"]
+    row["per_core_throughput_ratio"] = j["trajectories_per_cpu_s"] / nb["trajectories_per_cpu_s"]
+    return row
+
+
+def compare(law: str = "nttc", single_t_final: float | None = 200.0, seeds=(64, 256), horizons=(10.0, 200.0),
+            repeat: int = 1, lane: int | None = None, threads=None, progress=None) -> dict:
+    """jaxusv against the Numba Dopri5 peer: the single trajectory, then every (horizon, seeds)."""
+    import os as _os
+
+    from . import numba_dopri5 as nd
+    from .machine import machine
+
+    say = progress or (lambda *a: None)
+    ok, why = nd.available()
+    if not ok:
+        raise SystemExit(f"benchmarks.converged: the Numba peer cannot run: {why}")
+    res = {"device": _device(), "law": law, "machine": machine("float64"), "rows": [],
+           "peer_compile_or_cache_load_s": nd.compile_kernel()}
+    if single_t_final:
+        say(f"single trajectory, {single_t_final:g} s: jaxusv ...")
+        j = jax_single(law, single_t_final, repeat)
+        say("single trajectory: numba ...")
+        res["rows"].append(_pair_row("single", single_t_final, 1, j, peer(nd, law, single_t_final, 1, repeat, False)))
+    for T in horizons:
+        for n in seeds:
+            say(f"batched {n} x {T:g} s: jaxusv ...")
+            j = jax_batched(law, T, n, repeat, lane)
+            say(f"batched {n} x {T:g} s: numba ...")
+            res["rows"].append(_pair_row("batched", T, n, j, peer(nd, law, T, n, repeat, True, threads)))
+    load = _os.getloadavg()
+    res["machine"]["load_average_end"] = list(load)
+    res["targets"] = targets(res)
+    return res
+
+
+def targets(res: dict) -> dict:
+    out = {}
+    single = [r for r in res["rows"] if r["kind"] == "single"]
+    if single:
+        w = single[0]["wall_ratio"]
+        out["single_vs_peer"] = {"target": "<= 2 (jaxusv wall / peer wall)", "measured": w,
+                                 "met": w <= TARGETS["single_vs_peer"]}
+    batched = [r for r in res["rows"] if r["kind"] == "batched"]
+    if batched:
+        worst = min(r["per_core_throughput_ratio"] for r in batched)
+        out["batched_per_core_vs_peer"] = {"target": ">= 1 (trajectories per CPU s, jaxusv / peer)",
+                                           "measured": worst, "met": worst >= TARGETS["batched_per_core_vs_peer"]}
+    return out
+
+
+def format_compare(res: dict) -> str:
+    m = res["machine"]
+    lines = [f"converged mode (dopri5, rtol = atol = 1e-10): jaxusv vs the Numba Dopri5 peer, {res['law']}, "
+             f"{res['device']}",
+             f"load average at start {m.get('load_average_start')}, end {m.get('load_average_end')}; "
+             f"peer compile / cache load {res['peer_compile_or_cache_load_s']:.1f} s",
+             f"{'run':<22} {'who':<7} {'compile':>7} {'wall s':>9} {'cpu s':>9} {'traj/cpu s':>10} {'evals/traj':>10} "
+             f"{'ns/eval':>8} {'lockstep':>8} {'acc/traj':>9} {'rej/traj':>9}"]
+    for r in res["rows"]:
+        name = f"{r['kind']} {r['seeds']} x {r['t_final']:g} s"
+        for who in ("jaxusv", "numba"):
+            x = r[who]
+            comp = f"{x['compile_s']:7.1f}" if "compile_s" in x else f"{'-':>7}"
+            lines.append(f"{name:<22} {who:<7} {comp} {x['wall_s']:9.3f} {x['cpu_s']:9.3f} "
+                         f"{x['trajectories_per_cpu_s']:10.4g} {x['evaluations']:10.4g} {x['cpu_ns_per_evaluation']:8.1f} "
+                         f"{x['lockstep_waste']:8.3f} {x['steps_accepted']:9.4g} {x['steps_rejected']:9.4g}")
+            name = ""
+        lines.append(f"{'':<22} jaxusv/numba: wall {r['wall_ratio']:.2f}x, per-core throughput "
+                     f"{r['per_core_throughput_ratio']:.2f}x; RMS agreement {r['rms_agreement']:.2g}"
+                     + (f"; lane {r['jaxusv']['lane']} on {r['jaxusv']['devices']} devices" if "lane" in r["jaxusv"] else ""))
+    for name, t in res.get("targets", {}).items():
+        lines.append(f"target {name}: {t['target']}: measured {t['measured']:.2f} -> {'met' if t['met'] else 'NOT met'}")
+    return "\n".join(lines)
 
 
 def format_result(res: dict) -> str:
@@ -106,25 +329,46 @@ def format_result(res: dict) -> str:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.converged", description=__doc__.splitlines()[0])
     ap.add_argument("--law", default="nttc", choices=("nttc", "rc"))
-    ap.add_argument("--seeds", type=int, default=64, help="trajectories in the batch (the issue asks 1024)")
-    ap.add_argument("--t-final", type=float, default=200.0)
-    ap.add_argument("--rtol", type=float, default=None, help="default: the [simulation] default")
+    ap.add_argument("--single-t-final", type=float, default=200.0, help="single-trajectory horizon, s (0: skip)")
+    ap.add_argument("--seeds", type=int, nargs="*", default=[64, 256], help="batch sizes of the batched rows")
+    ap.add_argument("--horizons", type=float, nargs="*", default=[10.0, 200.0], help="horizons of the batched rows, s")
+    ap.add_argument("--lane", type=int, default=None, help="jaxusv lane width (default: the batch per device)")
+    ap.add_argument("--threads", type=int, default=None, help="Numba threads (default: all cores)")
+    ap.add_argument("--repeat", type=int, default=1, help="timed runs per measurement (median)")
+    ap.add_argument("--no-fixed", action="store_true", help="skip the adaptive vs 5 ms RK4 comparison")
+    ap.add_argument("--fixed-only", action="store_true", help="only the adaptive vs 5 ms RK4 comparison")
+    ap.add_argument("--fixed-seeds", type=int, default=8, help="seeds of the adaptive vs 5 ms RK4 comparison")
+    ap.add_argument("--t-final", type=float, default=10.0, help="horizon of the adaptive vs 5 ms RK4 comparison, s")
+    ap.add_argument("--rtol", type=float, default=None, help="fixed-step comparison only; default: the [simulation] default")
     ap.add_argument("--atol", type=float, default=None)
-    ap.add_argument("--pair", default="dopri5", choices=("dopri5", "bosh3"))
-    ap.add_argument("--out", default=None, help="write the result as JSON here")
+    ap.add_argument("--pair", default="dopri5", choices=("dopri5", "bosh3"), help="fixed-step comparison only")
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
+    for flag, vals in (("--seeds", args.seeds), ("--horizons", args.horizons), ("--repeat", [args.repeat]),
+                       ("--fixed-seeds", [args.fixed_seeds]), ("--t-final", [args.t_final])):
+        if any(not v > 0 for v in vals):
+            ap.error(f"{flag}: must be > 0")
     xla_flags.apply()  # what the command line sets, before JAX starts
+    xla_flags.use_all_cores()
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from jaxusv.config import Simulation
 
-    res = measure(args.law, args.seeds, args.t_final, args.rtol if args.rtol is not None else Simulation.rtol,
-                  args.atol if args.atol is not None else Simulation.atol, args.pair)
-    print(format_result(res))
+    out = {}
+    if not args.fixed_only:
+        progress = lambda msg: print(f"[converged] {msg}", flush=True)  # noqa: E731
+        out["peer"] = compare(args.law, args.single_t_final or None, args.seeds, args.horizons, args.repeat,
+                              args.lane, args.threads, progress)
+        print(format_compare(out["peer"]), flush=True)
+    if args.fixed_only or not args.no_fixed:
+        out["fixed"] = measure(args.law, args.fixed_seeds, args.t_final,
+                               args.rtol if args.rtol is not None else Simulation.rtol,
+                               args.atol if args.atol is not None else Simulation.atol, args.pair)
+        print(format_result(out["fixed"]))
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+            json.dump(out, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -50,6 +50,11 @@ def add_arguments(p: argparse.ArgumentParser, common=None) -> None:
     for flag, what in (("numba", "the Numba peer"), ("numpy", "the NumPy peer"), ("grad", "the gradient benchmark"),
                        ("roofline", "the roofline (3 extra compiles)"), ("recompile", "the recompilation check")):
         p.add_argument(f"--no-{flag}", action="store_true", help=f"skip {what}")
+    p.add_argument("--lane-sweep", type=int, nargs="+", default=None, metavar="WIDTH",
+                   help="instead of the benchmark: steps/s of RK4 and the adaptive integrator at these lane "
+                        "widths (vmapped trajectories on one device; e.g. 1 32 256 1024 4096 on a GPU)")
+    p.add_argument("--lane-sweep-t-final", type=float, default=1.0,
+                   help="horizon (s) of each lane-sweep point (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 

@@ -344,3 +344,47 @@ def test_bench_times_the_fixed_step_kernel_only(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "simulation.integrator" in err and "benchmarks.converged" in err
+
+
+# ----------------------------------------------------------------------------- the converged peer
+
+def test_dopri5_peer_draws_jaxusvs_normals():
+    """The Numba Dopri5 peer computes the rollout's own wave normals (Threefry + Box-Muller)
+    from each trajectory's key words, so both integrate the same trajectories."""
+    pytest.importorskip("numba")
+    from benchmarks import numba_dopri5 as nd
+    from jaxusv.model import rng
+
+    words = nd.key_words(0, 3)
+    for b in range(3):
+        for index in (1, 2, 12345):
+            want = np.asarray(rng.normals(jaxusv.trajectory_key(0, b), index, 6))
+            got = [z for j in range(3) for z in nd.normal_pair(np.uint64(words[b, 0]), np.uint64(words[b, 1]), index, j)]
+            np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+
+
+def test_converged_peer_comparison_at_a_tiny_size():
+    """python -m benchmarks.converged at 0.2 s: jaxusv and the Numba Dopri5 peer on the same
+    trajectories, single and batched, agree on the RMS inputs to the tolerance's level (the
+    fast mode chatters, so ~1e-6, see benchmarks/converged.py) and on the step counts, and
+    every figure of the table is printed."""
+    pytest.importorskip("numba")
+    from benchmarks import converged
+
+    res = converged.compare("nttc", 0.2, seeds=(3,), horizons=(0.2,))
+    single, batched = res["rows"]
+    assert single["kind"] == "single" and batched["kind"] == "batched" and batched["seeds"] == 3
+    for row in (single, batched):
+        assert row["rms_agreement"] < 1e-4, row["rms_agreement"]
+        j, nb = row["jaxusv"], row["numba"]
+        assert j["steps_accepted"] == pytest.approx(nb["steps_accepted"], rel=0.1)
+        assert j["evaluations"] > 6 * 40  # at least one attempt per 5 ms interval
+        assert nb["lockstep_waste"] == 0 and 0 <= j["lockstep_waste"] < 1
+        assert row["per_core_throughput_ratio"] > 0 and row["wall_ratio"] > 0
+    # trajectory 0 alone and in a vmapped lane: the same step sequence up to the rounding of
+    # scalar against vector code, which the chattering fast mode grows to ~1e-7
+    np.testing.assert_allclose(single["jaxusv"]["rms_tau"][0], batched["jaxusv"]["rms_tau"][0], rtol=1e-5)
+    text = converged.format_compare(res)
+    for needle in ("single 1 x 0.2 s", "batched 3 x 0.2 s", "ns/eval", "lockstep", "RMS agreement",
+                   "target single_vs_peer", "target batched_per_core_vs_peer", "AMD" if "AMD" in res["device"] else ""):
+        assert needle in text, needle
