@@ -11,6 +11,7 @@ import pytest
 from jaxusv.config import ConfigError, load_config
 from jaxusv.sim import adaptive
 from jaxusv.sim.batch import keys_for, run_batch, shared_axes
+from jaxusv.sim.integrators import Adaptive
 from jaxusv.sim.scenario import build
 from jaxusv.sim.simulate import run_one, trajectory_key
 
@@ -29,6 +30,9 @@ def case(changes=None, dt=DT, record=False, **settings):
     """Fixed-step RK4 unless ``settings`` (Settings fields) say otherwise."""
     cfg = load_config(None, {**SMOOTH, "simulation.dt": dt, "simulation.integrator": "rk4", **(changes or {})})
     s, p = build(cfg, record=record)
+    tolerances = {k: settings.pop(k) for k in ("pair", "rtol", "atol", "max_substeps") if k in settings}
+    if settings.get("integrator") == "adaptive":  # the integrator object with the tolerances given
+        settings["integrator"] = Adaptive(**tolerances)
     return dataclasses.replace(s, **settings), p
 
 
