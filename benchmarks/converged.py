@@ -72,7 +72,7 @@ def _run(settings, params, keys, axes, repeat: int):
 
 
 def measure(law: str, seeds: int, t_final: float, rtol: float, atol: float, pair: str, seed: int = 0,
-            repeat: int = 5) -> dict:
+            repeat: int = 5, changes=None) -> dict:
     """Adaptive against 5 ms fixed-step RK4, same vmapped batch.  The fixed-step run is timed
     ``repeat`` times (best kept: it is short and a shared machine's noise would dominate
     it), the adaptive run once."""
@@ -84,7 +84,7 @@ def measure(law: str, seeds: int, t_final: float, rtol: float, atol: float, pair
     from jaxusv.sim.integrators import RK4, Adaptive
     from jaxusv.sim.scenario import build
 
-    cfg = _config(law, t_final, {"simulation.seed": seed})
+    cfg = _config(law, t_final, {"simulation.seed": seed, **(changes or {})})
     s, p = build(cfg, record=False)
     keys, axes = keys_for(seed, np.arange(seeds)), shared_axes(p)
     n = s.n_steps
@@ -343,6 +343,8 @@ def main(argv=None) -> None:
     ap.add_argument("--rtol", type=float, default=None, help="fixed-step comparison only; default: the [simulation] default")
     ap.add_argument("--atol", type=float, default=None)
     ap.add_argument("--pair", default="dopri5", choices=("dopri5", "bosh3"), help="fixed-step comparison only")
+    ap.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="fixed-step comparison only: override a key of the Table 2 scenario (repeatable)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
     for flag, vals in (("--seeds", args.seeds), ("--horizons", args.horizons), ("--repeat", [args.repeat]),
@@ -354,7 +356,7 @@ def main(argv=None) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from jaxusv.config import Simulation
+    from jaxusv.config import Simulation, parse_assignments
 
     out = {}
     if not args.fixed_only:
@@ -365,7 +367,8 @@ def main(argv=None) -> None:
     if args.fixed_only or not args.no_fixed:
         out["fixed"] = measure(args.law, args.fixed_seeds, args.t_final,
                                args.rtol if args.rtol is not None else Simulation.rtol,
-                               args.atol if args.atol is not None else Simulation.atol, args.pair)
+                               args.atol if args.atol is not None else Simulation.atol, args.pair,
+                               changes=parse_assignments(args.changes))
         print(format_result(out["fixed"]))
     if args.out:
         with open(args.out, "w") as f:

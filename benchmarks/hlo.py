@@ -114,7 +114,10 @@ def hlo_step_stats(text: str) -> dict:
             "fusions": counts.get("fusion", 0), "multi_output_fusions": multi,
             "dots": counts.get("dot", 0), "copies": counts.get("copy", 0),
             "custom_calls": counts.get("custom-call", 0), "nested_while": nested,
-            "ops_executed_per_step": executed, "opcode_counts": counts, "sources": top}
+            "ops_executed_per_step": executed, "opcode_counts": counts, "sources": top,
+            # loops XLA compiled into one kernel each (jaxusv/xla_flags.py: the small-loop threshold);
+            # inside them the ops above run without a dispatch each
+            "small_loop_kernels": text.count('xla_cpu_small_call="true"')}
 
 
 def _cost(compiled) -> dict:

@@ -32,7 +32,9 @@ def sweep(cfg: Config, widths, t_final: float, repeats: int = 3, integrators=("r
     dev = jax.devices()[0]
     points = []
     for integ in integrators:
-        c = cfg.updated({"simulation.t_final": t_final, "simulation.integrator": integ})
+        steps = max(1, round(t_final / cfg.simulation.dt))  # nothing recorded: record_every is free
+        c = cfg.updated({"simulation.t_final": steps * cfg.simulation.dt, "simulation.record_every": steps,
+                         "simulation.integrator": integ})
         s, p = build(c, record=False)
         if s.adaptive:
             s = dataclasses.replace(s, lane_axis="lanes")

@@ -388,3 +388,15 @@ def test_converged_peer_comparison_at_a_tiny_size():
     for needle in ("single 1 x 0.2 s", "batched 3 x 0.2 s", "ns/eval", "lockstep", "RMS agreement",
                    "target single_vs_peer", "target batched_per_core_vs_peer", "AMD" if "AMD" in res["device"] else ""):
         assert needle in text, needle
+
+
+def test_lane_sweep_prints_steps_per_second_for_both_integrators(capsys):
+    """python -m benchmarks --lane-sweep W ...: RK4 and the adaptive integrator at each width
+    (the GPU-readiness sweep), here at a tiny size on the CPU."""
+    assert main(["bench", "--lane-sweep", "1", "2", "--lane-sweep-t-final", "0.05", "--repeats", "1", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] in (["rk4"], ["adaptive"])]
+    assert [(r[0], r[1]) for r in rows] == [("rk4", "1"), ("rk4", "2"), ("adaptive", "1"), ("adaptive", "2")]
+    assert all(float(r[4]) > 0 for r in rows)  # steps/s
+    assert all(r[5] == "-" for r in rows[:2]) and all(float(r[5]) > 0 for r in rows[2:])  # attempts/s
+    assert main(["bench", "--lane-sweep", "0"]) == 2
