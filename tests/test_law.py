@@ -11,7 +11,7 @@ import pytest
 
 import jaxusv
 from jaxusv import cli, montecarlo
-from jaxusv.config import ConfigError, load_config
+from jaxusv.config import load_config
 from jaxusv.model.law import LawError, from_components, get_param, set_param, to_components
 from jaxusv.sim.scenario import build
 from jaxusv.sim.simulate import run_one, trajectory_key

@@ -46,7 +46,7 @@ def run(config, out, *, law=None, law_fn: Optional[Callable] = None, resume: boo
             check_law(out, plan)
         prepare(out, plan, resume=resume, force=force)
         if not resume:
-            io.write_json(out / LAW_FILE, {"law": plan_law(plan)})
+            record_law(out, plan)
     distributed.barrier("jaxusv-montecarlo-prepared")
     if process_index != 0:
         check_manifest(out, plan)  # the one process 0 wrote
@@ -68,7 +68,7 @@ def run(config, out, *, law=None, law_fn: Optional[Callable] = None, resume: boo
     return res
 
 
-#: The identity of a run's user law, beside the manifest (null for the built-in laws).
+#: The identity of a run's user law, beside the manifest (none for the built-in laws).
 LAW_FILE = "law.json"
 
 
@@ -76,13 +76,26 @@ def plan_law(plan) -> Optional[dict]:
     return lw.fingerprint(plan.user_law) if plan.user_law is not None else None
 
 
+def record_law(out: Path, plan) -> None:
+    """Write ``law.json`` for a user law's run (and remove one a forced run left behind)."""
+    if plan.user_law is not None:
+        io.write_json(out / LAW_FILE, {"law": plan_law(plan)})
+    elif (out / LAW_FILE).exists():
+        (out / LAW_FILE).unlink()
+
+
 def check_law(out: Path, plan) -> None:
     """Refuse to resume ``out`` with another law than it was run with, in one line naming the law."""
     path = out / LAW_FILE
     if not path.exists():
-        return  # no run there, or one written before laws were recorded: the fingerprint decides
+        if plan.user_law is not None and (out / "run.json").exists():
+            now = plan_law(plan)
+            raise io.OutputError(f"--resume {out}: the run was made with the config's built-in laws, not the law "
+                                 f"{now['name']!r} given now")
+        return  # a built-in law's run: the fingerprint decides
     try:
         recorded = json.loads(path.read_text())["law"]
+        recorded["name"], recorded["origin"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise io.OutputError(f"{path}: unreadable ({e})") from None
     now = plan_law(plan)
@@ -91,9 +104,6 @@ def check_law(out: Path, plan) -> None:
     if now is None:
         raise io.OutputError(f"--resume {out}: the run was made with the user law {recorded['name']!r} "
                              f"({recorded['origin']}); resume it with that law (law=, or controller.law)")
-    if recorded is None:
-        raise io.OutputError(f"--resume {out}: the run was made with the config's built-in laws, not the law "
-                             f"{now['name']!r} given now")
     parts = [k for k in ("name", "origin", "code", "params", "state") if recorded.get(k) != now.get(k)]
     raise io.OutputError(f"--resume {out}: the law {now['name']!r} ({now['origin']}) differs from the law "
                          f"{recorded['name']!r} the run was made with: its {', '.join(parts)}")
