@@ -1,9 +1,11 @@
-"""A user control law (``law_fn``) through the rollout, the batch and the Monte Carlo engine.
+"""A user control law (a ``jaxusv.Law``, and the older ``law_fn``) through the rollout, the
+batch and the Monte Carlo engine.
 
-The user law here is RC written afresh from docs/MODEL.md §4-§5 with ``jnp`` matrices --
-nothing from ``jaxusv.model.control`` or ``jaxusv.model.vessel``; only the region centre
-``ctx.eta0`` comes from the library -- so reproducing ``controller.law = "rc"`` checks the
-plumbing (modes, lag, adaptation, batching, gradients), not a law against itself.
+The user law here is RC written afresh from docs/MODEL.md §4-§5 with ``jnp`` matrices, its own
+params and ``theta_hat`` as its state -- nothing from ``jaxusv.model.control`` or
+``jaxusv.model.vessel``; only the region centre ``ctx.eta0`` and ``ctx.tau_max`` come from the
+library -- so reproducing ``controller.law = "rc"`` checks the plumbing (modes, lag,
+adaptation, batching, gradients), not a law against itself.
 """
 import dataclasses
 
