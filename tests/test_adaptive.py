@@ -26,9 +26,15 @@ DT = 0.05
 
 
 def case(changes=None, dt=DT, record=False, **settings):
-    """Fixed-step RK4 unless ``settings`` (Settings fields) say otherwise."""
+    """Fixed-step RK4 unless ``settings`` (Settings fields) say otherwise; ``integrator="adaptive"``
+    with ``pair``, ``rtol``, ``atol``, ``max_substeps``: an Adaptive integrator with those."""
+    from jaxusv.sim.integrators import Adaptive
+
     cfg = load_config(None, {**SMOOTH, "simulation.dt": dt, "simulation.integrator": "rk4", **(changes or {})})
     s, p = build(cfg, record=record)
+    if settings.pop("integrator", None) == "adaptive":
+        settings["integrator"] = Adaptive(**{k: settings.pop(k) for k in ("pair", "rtol", "atol", "max_substeps")
+                                             if k in settings})
     return dataclasses.replace(s, **settings), p
 
 
