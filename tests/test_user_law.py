@@ -125,10 +125,19 @@ def _close(a, b, rtol=RTOL, atol=ATOL):
     np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=rtol, atol=atol)
 
 
+#: The adaptive integrator's step counts: which attempts the error controller accepts depends on
+#: rounding-level differences between two codes of the same law (and on how XLA compiles the loop),
+#: so the counts agree to a few percent while every physical metric agrees to the tolerance.
+STEP_COUNTS = ("steps_accepted", "steps_rejected", "intervals_capped")
+
+
 def _same_metrics(a: dict, b: dict, rtol=RTOL, atol=ATOL):
     assert a.keys() == b.keys()
     for k in a:
-        _close(a[k], b[k], rtol, atol)
+        if k in STEP_COUNTS:
+            _close(a[k], b[k], rtol=0.05, atol=2)
+        else:
+            _close(a[k], b[k], rtol, atol)
 
 
 @pytest.fixture(scope="module", params=list(MODES))
