@@ -11,7 +11,8 @@ Modules, by role:
 - :mod:`.loop`: the projected optax loop, region keeping; :mod:`.checkpoint`: checkpoint and resume;
 - :mod:`.evaluation`: random search and the held-out comparison; :mod:`.heldout`: held-out through the Monte Carlo engine;
 - :mod:`.work`: the size of a run, estimated and bounded before anything compiles;
-- :mod:`.outputs`: tuned gains as TOML; :mod:`.plots`, :mod:`.cli` (``jaxusv tune``).
+- :mod:`.pipeline`: :func:`run`, the whole pipeline as a library call (files only with ``out``);
+- :mod:`.outputs`: tuned gains as TOML; :mod:`.plots`, :mod:`.cli` (``jaxusv tune``, a thin wrapper of :func:`run`).
 """
 from __future__ import annotations
 
@@ -22,12 +23,13 @@ from .estimators import FORWARD_MAX, check, evaluate_gradient, pathwise_mode
 from .evaluation import batch_metrics, held_out, paired, random_search
 from .loop import EXIT_NONFINITE, TuneResult, TuningStopped, optimise, optimizer
 from .objective import Problem, Terms, Weights, per_trajectory, problem, sqrt_block, training_samples, tuning_settings
+from .pipeline import TuningResult, run
 from .outputs import gains_fragment, toml_text, tuned_config, write_text
 from .samples import HELD_OUT_OFFSET, SEARCH_OFFSET, Samples, perturbed_vessels, samples
 from .section import FALLBACKS, MODES, OPTIMIZERS, SCHEDULES, TUNABLE, Tuning, section
 from .space import (AXES, GAIN_SPAN, KS_MAX_FACTOR, Space, as_lists, beta_bound, coordinates, flat, free_names,
                     gains_dict, initial_gains, labels, project, space, stack, to_host, unflat, with_gains)
 
-__all__ = ["Tuning", "TUNABLE", "Space", "Problem", "TuneResult", "TuningStopped", "space", "problem",
+__all__ = ["run", "TuningResult", "Tuning", "TUNABLE", "Space", "Problem", "TuneResult", "TuningStopped", "space", "problem",
            "evaluate_gradient", "optimise", "random_search", "held_out", "gains_fragment", "tuned_config",
            "coordinates", "flat", "unflat", "labels", "eps_barrier"]

@@ -1,28 +1,12 @@
-"""``jaxusv tune CONFIG --out DIR`` (or ``--resume DIR``): gain tuning, held-out evaluation, plots.
-
-A run directory holds:
-
-    config.json          the raw config (what --resume reads)
-    checkpoint.npz       coordinates z, optax state, iteration, history (atomic, every checkpoint_every)
-    history.json         per-iteration cost, input/region terms, gradient, gains, wall time
-    tuned_gains.toml     [controller] beta, eps, ks -- the last good gains (also after a NaN stop)
-    tuned_config.toml    the resolved config with the tuned gains (a plain run definition)
-    summary.json         held-out evaluation (paired differences, 95 % CIs), random search, timing
-    held_out/            the held-out Monte Carlo (jaxusv.montecarlo run directory: summary, results.npz)
-    loss.png, inputs.png
-"""
+"""``jaxusv tune CONFIG --out DIR`` (or ``--resume DIR``): :func:`jaxusv.tuning.run` and its report
+(the run directory's files: :mod:`jaxusv.tuning.pipeline`)."""
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 
-import numpy as np
-
 from .. import commands
-from .. import io
-from ..config import Config, ConfigError
-from .checkpoint import check_resumable
+from ..config import ConfigError
+from .checkpoint import recorded_config
 
 
 def _args(p, common) -> None:
@@ -34,127 +18,6 @@ def _args(p, common) -> None:
     p.add_argument("--resume", metavar="DIR", help="continue an interrupted run from its last checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar or report")
-
-
-def _header(cfg: Config, status: str) -> str:
-    ctl = cfg.controller
-    mode = f"{ctl.sampling}" + (f" period={ctl.period:g}s" if ctl.sampling == "sampled" else "")
-    return (f"jaxusv tune: law={ctl.law} {mode} dt={cfg.simulation.dt:g}s "
-            f"lag={list(cfg.actuator.time_constant)} waves={cfg.waves.enabled}\nstatus: {status}")
-
-
-def _write_gains(out: Path, cfg: Config, gains: dict, status: str) -> None:
-    from .. import tuning as tu
-
-    tu.write_text(out / "tuned_gains.toml", tu.gains_fragment(gains, _header(cfg, status)))
-    tu.write_text(out / "tuned_config.toml", tu.toml_text(tu.tuned_config(cfg, gains), _header(cfg, status)))
-
-
-def _recorded(pb, z, index: int, horizon: float) -> dict:
-    """Recorded t, tau of held-out sample ``index`` with coordinates z."""
-    import jax
-
-    from .. import tuning as tu
-    from ..sim.simulate import run_one
-
-    s = tu.tuning_settings(pb.cfg, horizon, record=True)
-    smp = tu.samples(pb.base, pb.seed, [tu.HELD_OUT_OFFSET + index], pb.tc.perturbation)
-    vessel = jax.tree_util.tree_map(lambda a: a[0], smp.vessels)
-    gains = tu.with_gains(pb.base.gains, pb.space.anchor, z)
-    out = run_one(s, pb.base._replace(vessel=vessel, gains=gains), smp.keys[0])
-    return {"t": np.asarray(out.record.t), "tau": np.asarray(out.record.tau)}
-
-
-def run(cfg: Config, out, resume: bool = False, force: bool = False, quiet: bool = False) -> dict:
-    """Tune, evaluate on held-out samples, write the run directory; returns summary.json's content."""
-    from .. import tuning as tu
-    from . import plots as tp
-
-    out = Path(out)
-    if resume:
-        io.prepare_dir(out, force=True)  # claim it: no second writer while we resume
-        check_resumable(out / "checkpoint.npz", cfg)  # a refused resume changes nothing in the directory
-    else:
-        io.prepare_dir(out, force)
-    io.write_json(out / "config.json", cfg.raw)  # on resume: with any --set changes (e.g. more iterations)
-    pb = tu.problem(cfg)
-    tc = pb.tc
-    work = tu.work.estimate(cfg, tc)  # refused in Tuning.check if it cannot finish or fit
-    if not quiet:
-        for note in pb.notes + (f"tuning: {work.describe()}",):
-            print(note, flush=True)
-    t_start = time.perf_counter()
-    try:
-        res = tu.optimise(pb, out / "checkpoint.npz", resume=resume, progress=not quiet)
-    except tu.TuningStopped as e:
-        gains = tu.gains_dict(pb.space, pb.base.gains, e.z)
-        _write_gains(out, cfg, gains, str(e))
-        io.write_json(out / "history.json", e.history)
-        if e.history and len(e.history) > 1:
-            tp.loss_figure(e.history, title=str(e)[:120]).savefig(out / "loss.png", dpi=120)
-        io.write_json(out / "summary.json", {"kind": "tune", "status": str(e), "tuned_gains": gains,
-                                             "history_length": len(e.history), "config": cfg.to_dict(),
-                                             "provenance": io.provenance([pb.seed])})
-        raise
-    io.write_json(out / "history.json", res.history)
-    _write_gains(out, cfg, res.gains, res.status)
-    walls = [h["wall_s"] for h in res.history if not h.get("failed")]
-
-    search = None
-    budget = sum(h["rollouts"] for h in res.history)
-    if tc.random_search and budget > 0:
-        if not quiet:
-            print(f"random search: {budget // tc.seeds_per_iteration} candidates x {tc.seeds_per_iteration} samples "
-                  f"({budget} rollouts, the tuner's budget)", flush=True)
-        search = tu.random_search(pb, budget)
-
-    evaluation = None
-    if tc.eval_trajectories > 0:
-        cands = {"initial": pb.space.z_config, "tuned": res.z}
-        if search is not None:
-            cands["random_search"] = search["z"]
-        if not quiet:
-            print(f"held-out evaluation: {tc.eval_trajectories} trajectories x {len(cands)} gain sets", flush=True)
-        evaluation = tu.held_out(pb, cands, montecarlo_dir=out / "held_out")
-        horizon = evaluation["horizon"]
-        recs = {"initial": _recorded(pb, pb.space.z_config, 0, horizon), "tuned": _recorded(pb, res.z, 0, horizon)}
-        tp.inputs_figure(recs, cfg.controller.tau_max,
-                         title=f"held-out trajectory 0 ({cfg.controller.law}, {cfg.controller.sampling}, "
-                               f"dt={cfg.simulation.dt:g} s)").savefig(out / "inputs.png", dpi=120)
-    held = {k: v["cost"] for k, v in evaluation["summary"].items()} if evaluation else None
-    tp.loss_figure(res.history, title=f"{cfg.controller.law} {cfg.controller.sampling}, mode={tc.mode}, "
-                   f"B={tc.seeds_per_iteration}, horizon={pb.settings.t_final:g} s",
-                   held_out=held, held_out_horizon=evaluation["horizon"] if evaluation else None
-                   ).savefig(out / "loss.png", dpi=120)
-
-    summary = {
-        "kind": "tune", "status": res.status,
-        "mode": {"gradient": tc.mode, "sampling": cfg.controller.sampling, "dt": cfg.simulation.dt,
-                 "period": cfg.controller.period if cfg.controller.sampling == "sampled" else None,
-                 "lag": list(cfg.actuator.time_constant), "law": cfg.controller.law, "waves": cfg.waves.enabled,
-                 "precision": cfg.simulation.precision, "horizon": pb.settings.t_final,
-                 "checkpoint_block_steps": pb.settings.block,
-                 "estimators": {k: sum(h["estimator"] == k for h in res.history)
-                                for k in sorted({h["estimator"] for h in res.history})},
-                 "fallbacks": sum(bool(h["fallback_reason"]) and h["estimator"] in ("fd", "es") for h in res.history),
-                 "region_refusals": sum(not h["accepted"] for h in res.history)},
-        "barrier": pb.barrier._asdict() if pb.barrier is not None else None, "notes": list(pb.notes),
-        "final_check": res.final_check,
-        "space": {"labels": list(pb.space.labels), "anchor": tu.as_lists(pb.space.anchor),
-                  "lo": tu.as_lists(pb.space.lo), "hi": tu.as_lists(pb.space.hi),
-                  "beta_bound": pb.space.beta_bound, "ks_min": pb.space.ks_min, 
-                  "eps_max": pb.space.eps_max if np.isfinite(pb.space.eps_max) else None},
-        "initial_gains": tu.gains_dict(pb.space, pb.base.gains, pb.space.z_config), "tuned_gains": res.gains,
-        "start_gains": tu.gains_dict(pb.space, pb.base.gains, pb.space.z0),
-        "iterations": len(walls), "rollouts": budget, "work_estimate": {**work._asdict(), "total": work.total},
-        "timing": {"loop_wall_s": res.wall_s, "total_wall_s": time.perf_counter() - t_start,
-                   "first_iteration_s": walls[0] if walls else None,
-                   "median_iteration_s": float(np.median(walls[1:])) if len(walls) > 1 else None},
-        "random_search": search, "held_out": evaluation, "config": cfg.to_dict(),
-        "provenance": io.provenance([pb.seed]),
-    }
-    io.write_json(out / "summary.json", summary)
-    return summary
 
 
 def _fmt_pair(p: dict) -> str:
@@ -210,12 +73,19 @@ def cmd_tune(args) -> int:
         raise ConfigError("tune: give either --out DIR (new run) or --resume DIR")
     changes = parse_assignments(args.changes)
     if args.resume:
-        path = Path(args.resume) / "config.json"
         try:
-            raw = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"--resume: {path} not found (not a tuning run directory)") from None
-        cfg = load_config(args.config) if args.config else Config.from_dict(raw)
+            recorded = load_config(recorded_config(args.resume))
+        except ConfigError as e:
+            if str(e).startswith("--resume"):
+                raise
+            raise ConfigError(f"--resume: {Path(args.resume) / 'config.json'} is not a valid config ({e})") from None
+        cfg = recorded
+        if args.config:  # the run's own config file: the same run definition as config.json records
+            cfg = load_config(args.config)
+            if cfg.to_dict() != recorded.to_dict():
+                raise ConfigError(f"--resume {args.resume}: {args.config} is not the config of the run written there "
+                                  f"(its config.json differs); resume with no CONFIG (the run's own), and "
+                                  f"--set tuning.iterations=N to extend it")
         if changes:
             cfg = cfg.updated(changes)
     elif args.config is None:
@@ -224,7 +94,7 @@ def cmd_tune(args) -> int:
         cfg = load_config(args.config, changes)
     out = args.out or args.resume
     try:
-        summary = run(cfg, out, resume=bool(args.resume), force=args.force, quiet=args.quiet)
+        summary = tu.run(cfg, out=out, resume=bool(args.resume), force=args.force, quiet=args.quiet).summary
     except tu.TuningStopped as e:
         print(f"jaxusv: error: {e}; last good gains in {Path(out) / 'tuned_gains.toml'}", file=sys.stderr)
         return tu.EXIT_NONFINITE
@@ -234,4 +104,4 @@ def cmd_tune(args) -> int:
     return 0
 
 
-__all__ = ["cmd_tune", "run", "format_report"]
+__all__ = ["cmd_tune", "format_report"]
