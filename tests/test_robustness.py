@@ -343,3 +343,185 @@ def test_user_trajectory_with_wrong_output_is_named(name):
 def test_user_trajectory_that_fails_says_how_it_was_called():
     with pytest.raises(TypeError, match=r"^trajectory_fn: calling it as fn\(TrajectoryParams, t: \(\) float64"):
         jaxusv.simulate(None, changes=SHORT, trajectory_fn=lambda p, t, e: p.no_such_field)
+
+
+# --- tuning robustness ---
+# jaxusv tune: resume against a changed config or a damaged run directory, a missing [tuning]
+# section, seeds beyond the held-out stream, horizons beyond the scenario.  The run directories
+# are real ``jaxusv tune`` runs with the estimator replaced by a fake (no rollout compiles).
+
+TUNE_TINY = """
+[simulation]
+t_final = 1.0
+dt = 0.005
+record_every = 10
+[trajectory]
+kind = "line"
+[initial]
+eta = [-1.0, 0.5, 0.0]
+[controller]
+sampling = "sampled"
+period = 0.005
+[tuning]
+free = ["eps"]
+mode = "fd"
+iterations = 3
+seeds_per_iteration = 1
+eval_trajectories = 0
+random_search = false
+checkpoint_every = 1
+"""
+
+
+@pytest.fixture
+def fake_tuner(monkeypatch):
+    """The tuning loop's estimator and forward check become a quadratic in the coordinates (no rollout)."""
+    from jaxusv import tuning as tu
+
+    def est(pb, z, smp, mode=None, iteration=0):
+        v = tu.flat(z) + 1.0
+        return {"cost": float(v @ v), "input": float(v @ v), "region": 0.0, "n_diverged": 0, "keep": 1.0,
+                "grad": tu.unflat(z, 2 * v), "estimator": "fd", "pathwise_norm": None, "explosion_ratio": None,
+                "fallback_reason": None, "rollouts": 1}
+
+    def chk(pb, zs, smp):
+        return [{"cost": 0.0, "input": 0.0, "region": 0.0, "n_diverged": 0, "keep": 1.0} for _ in zs]
+
+    monkeypatch.setattr(tu.estimators, "evaluate_gradient", est)
+    monkeypatch.setattr(tu.estimators, "check", chk)
+
+
+def _tune_run(tmp_path, capsys, text=TUNE_TINY):
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    out = tmp_path / "run"
+    code, err = _run(capsys, "tune", str(path), "--out", str(out), "--quiet")
+    assert code == 0, err
+    return path, out
+
+
+def _snapshot(out):
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file() and not p.name.startswith(".")}
+
+
+def test_tune_resume_with_another_config_file_is_refused(tmp_path, capsys, fake_tuner):
+    """A 3-iteration run resumed with a 60-iteration config ran 60 iterations into the old directory."""
+    import json
+
+    path, out = _tune_run(tmp_path, capsys)
+    before = _snapshot(out)
+    longer = tmp_path / "longer.toml"
+    longer.write_text(TUNE_TINY.replace("iterations = 3", "iterations = 60"))
+    code, err = _run(capsys, "tune", str(longer), "--resume", str(out), "--quiet")
+    _assert_refused(code, err, "not the config of the run written there")
+    assert _snapshot(out) == before
+    # without its checkpoint the run directory still names its config
+    (out / "checkpoint.npz").unlink()
+    code, err = _run(capsys, "tune", "--resume", str(out), "--quiet", "--set", "tuning.learning_rate=0.3")
+    _assert_refused(code, err, "another config")
+    assert json.loads((out / "config.json").read_text()) == json.loads(before["config.json"])
+    # the run's own file, and an explicit extension, resume
+    (tmp_path / "b").mkdir()
+    path2, out2 = _tune_run(tmp_path / "b", capsys)
+    code, err = _run(capsys, "tune", str(path2), "--resume", str(out2), "--quiet")
+    assert code == 0, err
+    code, err = _run(capsys, "tune", "--resume", str(out2), "--quiet", "--set", "tuning.iterations=5")
+    assert code == 0, err
+    assert len(json.loads((out2 / "history.json").read_text())) == 5
+
+
+def test_tune_library_resume_checks_the_recorded_config(tmp_path, capsys, fake_tuner):
+    from jaxusv import tuning as tu
+
+    path, out = _tune_run(tmp_path, capsys)
+    (out / "checkpoint.npz").unlink()
+    with pytest.raises(ConfigError, match="another config"):
+        tu.run(load_config(path, {"tuning.fd_step": 0.01}), out=out, resume=True)
+
+
+def test_tune_without_a_tuning_section_runs_its_checks(tmp_path, capsys):
+    """Without [tuning], the defaults are checked like a written section: continuous mode is refused."""
+    out = tmp_path / "Y"
+    code, err = _run(capsys, "tune", WAVES, "--out", str(out), "--quiet")
+    _assert_refused(code, err, "tuning: the input metrics of the continuous-mode loop depend on dt")
+    assert not out.exists()
+    code, err = _run(capsys, "tune", WAVES, "--out", str(out), "--quiet", "--set", "controller.sampling=\"sampled\"",
+                     "--set", "controller.period=0.005", "--set", "controller.beta=[10.0, 10.0, 1060.0]")
+    _assert_refused(code, err, "controller.beta[2]")  # the default free gains' box, as with a written section
+    assert not out.exists()
+    from jaxusv import tuning as tu
+
+    with pytest.raises(ConfigError, match="continuous-mode"):
+        tu.section(load_config(WAVES))
+
+
+@pytest.mark.parametrize("seed", [2**63, 2**64 + 3, 2**63 - 2**40])
+def test_tune_seed_beyond_the_held_out_stream_is_refused(tmp_path, capsys, seed):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TUNE_TINY)
+    out = tmp_path / "run"
+    code, err = _run(capsys, "tune", str(path), "--out", str(out), "--quiet", "--set", f"tuning.seed={seed}")
+    _assert_refused(code, err, "tuning.seed")
+    assert not out.exists()
+
+
+def test_tune_seeds_above_int32_draw_their_own_vessels():
+    import tomllib
+
+    from jaxusv import tuning as tu
+
+    pb = tu.problem(load_config(tomllib.loads(TUNE_TINY)))
+    a = tu.perturbed_vessels(pb.base, 2**31 + 5, [0, 1], 0.1)
+    b = tu.perturbed_vessels(pb.base, 5, [0, 1], 0.1)
+    assert np.all(np.isfinite(a.Yvv)) and not np.allclose(a.Yvv, b.Yvv)
+
+
+@pytest.mark.parametrize("damage", ["garbage", "list", "truncated", "not-a-config"])
+def test_tune_resume_with_a_corrupt_config_json_names_it(tmp_path, capsys, fake_tuner, damage):
+    path, out = _tune_run(tmp_path, capsys)
+    text = (out / "config.json").read_text()
+    (out / "config.json").write_text({"garbage": "{\x00 not json", "list": "[1, 2]", "truncated": text[: len(text) // 2],
+                                      "not-a-config": '{"simulation": {"dt": -1}}'}[damage])
+    before = _snapshot(out)
+    code, err = _run(capsys, "tune", "--resume", str(out), "--quiet")
+    _assert_refused(code, err, "config.json")
+    assert _snapshot(out) == before
+
+
+@pytest.mark.parametrize("damage", ["flipped", "truncated", "garbage", "history"])
+def test_tune_resume_with_a_corrupt_checkpoint_names_it(tmp_path, capsys, fake_tuner, damage):
+    path, out = _tune_run(tmp_path, capsys)
+    ck = out / "checkpoint.npz"
+    data = bytearray(ck.read_bytes())
+    if damage == "flipped":  # inside a member's data: a CRC or decompression error, not a torn zip
+        for i in range(len(data) // 3, len(data) // 3 + 64):
+            data[i] ^= 0xFF
+    elif damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "garbage":
+        data = bytearray(b"not a checkpoint at all" * 10)
+    if damage == "history":
+        with np.load(ck) as d:
+            arrays = {k: d[k] for k in d.files}
+        arrays["history"] = np.asarray("{not json")
+        np.savez(ck, **arrays)
+    else:
+        ck.write_bytes(bytes(data))
+    code, err = _run(capsys, "tune", "--resume", str(out), "--quiet", "--set", "tuning.iterations=4")
+    _assert_refused(code, err, "checkpoint.npz")
+
+
+@pytest.mark.parametrize("changes, culprit", [
+    ({"tuning.max_steps": 1}, "tuning.max_steps"),
+    ({"tuning.horizon": 2.0}, "tuning.horizon"),
+    ({"tuning.eval_horizon": 2.0, "tuning.eval_trajectories": 2}, "tuning.eval_horizon"),
+])
+def test_tune_sizes_name_their_own_key(tmp_path, capsys, changes, culprit):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TUNE_TINY)
+    out = tmp_path / "run"
+    argv = [a for k, v in changes.items() for a in ("--set", f"{k}={v}")]
+    code, err = _run(capsys, "tune", str(path), "--out", str(out), "--quiet", *argv)
+    _assert_refused(code, err, culprit)
+    assert err.split("jaxusv: error: ")[1].startswith(culprit), err
+    assert not out.exists()

@@ -82,7 +82,9 @@ def test_a_run_that_cannot_finish_is_refused_with_its_estimate(changes, culprit)
     msg = str(e.value)
     assert e.value.key == culprit and msg.startswith(culprit + ":") and "\n" not in msg, msg
     assert "trajectory-steps" in msg and "tuning.max_steps = 1e+11" in msg
-    raised = _cfg(**{"tuning.iterations": 30, **changes, "tuning.max_steps": 1e30})  # the bound is the user's
+    longest = max([changes.get("tuning.horizon", 0.0), changes.get("tuning.eval_horizon", 0.0), 200.0])
+    raised = _cfg(**{"tuning.iterations": 30, **changes, "tuning.max_steps": 1e30,  # the bound is the user's
+                     "simulation.t_final": longest})  # a horizon longer than the scenario is refused
     assert tu.work.estimate(raised, raised.extra["tuning"]).total > 1e11
 
 
@@ -280,15 +282,19 @@ def test_kept_gains_never_diverged(tmp_path, fake):
     np.testing.assert_array_equal(tu.flat(e.value.z), calls[0])
 
 
-def test_region_keeping_refuses_iterates_that_give_up_the_region(fake):
+def _region_problem(fake, step):
     """The cost pulls eps down without bound; below z_eps = -1 the ship would leave its region
-    (keep 0.5 against the initial gains' 1.0).  Such iterates are refused; the kept gains keep the region."""
+    (keep 0.5 against the initial gains' 1.0)."""
     keep = lambda z: 1.0 if float(z.eps) > -1.0 else 0.5
     fake(lambda z: _estimate(z, float(np.exp(z.eps)), np.array([float(np.exp(z.eps))]), keep=keep(z)),
-         check=lambda z: {"cost": 0.0, "input": 0.0, "region": 0.0, "n_diverged": 0,
-                          "keep": keep(z)})
-    pb = _small(**{"tuning.iterations": 20, "tuning.free": ["eps"], "tuning.barrier": False,
-                   "tuning.learning_rate": 0.3})
+         check=lambda z: {"cost": 0.0, "input": 0.0, "region": 0.0, "n_diverged": 0, "keep": keep(z)})
+    return _small(**{"tuning.iterations": 20, "tuning.free": ["eps"], "tuning.barrier": False,
+                     "tuning.learning_rate": 0.3, "tuning.region_step": step})
+
+
+def test_region_keeping_refuses_iterates_that_give_up_the_region(fake):
+    """region_step = "refuse": iterates that give up the region are refused; the kept gains keep it."""
+    pb = _region_problem(fake, "refuse")
     res = tu.optimise(pb)
     refused = [h for h in res.history if not h["accepted"]]
     assert refused and all(h["keep"] < h["keep_initial"] - pb.tc.region_keeping for h in refused)
@@ -296,6 +302,22 @@ def test_region_keeping_refuses_iterates_that_give_up_the_region(fake):
     assert -1.0 < float(res.z.eps) < -0.5  # pressed against the region limit, not beyond it
     off = tu.optimise(tu.problem(pb.cfg.updated({"tuning.region_keeping": 1.0})))
     assert float(off.z.eps) < -1.0  # the constraint is what held it
+
+
+def test_backtracking_shortens_steps_until_the_region_is_kept(fake):
+    """region_step = "backtrack" (the default): a step that would give up the region is halved until it keeps
+    it, on the batch its gradient came from; no iterate is refused."""
+    pb = _region_problem(fake, "backtrack")
+    assert tu.Tuning().region_step == "backtrack"
+    res = tu.optimise(pb)
+    assert all(h["accepted"] for h in res.history)
+    assert all(float(h["z"]["eps"]) > -1.0 for h in res.history) and float(res.z.eps) > -1.0
+    fractions = [h["step_fraction"] for h in res.history]
+    assert 1.0 in fractions and any(0.0 < f < 1.0 for f in fractions) and min(fractions) >= 0.0
+    # each step length checked costs one forward batch (B = 1), counted in the budget random search gets
+    assert all(h["rollouts"] >= 1 + 1 + 1 for h in res.history)
+    # pressed against the region limit: within the shortest step tried (lr x 2^-backtracks) of it
+    assert -1.0 < float(res.z.eps) < -1.0 + pb.tc.learning_rate * 0.5 ** pb.tc.backtracks
 
 
 # ----------------------------------------------------------------------------- meaning of the cost

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +23,8 @@ from .space import coordinates, free_names
 FORMAT = 2
 #: Keys that may change between a checkpoint and its resume.
 RESUMABLE = ("iterations", "checkpoint_every", "max_steps")
+#: What reading a damaged ``.npz`` or JSON file can raise (a torn zip, a flipped byte, garbage, a missing key).
+UNREADABLE = (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile, zlib.error)
 
 
 def fingerprint(cfg: Config) -> str:
@@ -39,6 +43,41 @@ def save_checkpoint(path, cfg: Config, z: Gains, opt_state, iteration: int, hist
     io.atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
+def recorded_config(out) -> dict:
+    """The raw config a run directory recorded (``config.json``), or a one-line ConfigError naming the file."""
+    path = Path(out) / "config.json"
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--resume: {path} not found (not a tuning run directory)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise ConfigError(f"--resume: {path} is not readable JSON ({type(e).__name__}: {_first_line(e)}); "
+                          f"it is not a tuning run's config, start a new run") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"--resume: {path} holds a JSON {type(raw).__name__}, not a config table; start a new run")
+    return raw
+
+
+def _first_line(e: Exception) -> str:
+    return (str(e).splitlines() or [""])[0][:120]
+
+
+def check_run_config(out, cfg: Config) -> None:
+    """Refuse to resume run directory ``out`` with a config other than the one it recorded
+    (``tuning.`` RESUMABLE keys may change), checkpoint or not."""
+    from ..config import load_config
+
+    path = Path(out) / "config.json"
+    try:
+        recorded = load_config(recorded_config(out))
+    except ConfigError as e:
+        raise ConfigError(f"--resume: {path} is not a valid config ({e})") from None
+    if fingerprint(recorded) != fingerprint(cfg):
+        raise ConfigError(f"--resume: {out} holds a run of another config (its {path.name} differs; only "
+                          f"tuning.{' and tuning.'.join(RESUMABLE)} may change on resume); resume with its own "
+                          f"config (or none), or start a new run")
+
+
 def check_resumable(path, cfg: Config) -> None:
     """Refuse (before anything is written) to resume ``path`` with a config it was not made for."""
     try:
@@ -46,7 +85,7 @@ def check_resumable(path, cfg: Config) -> None:
             data = {k: d[k] for k in ("format", "fingerprint") if k in d.files}
     except FileNotFoundError:
         return  # no checkpoint yet: the run starts from iteration 0
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+    except UNREADABLE as e:
         raise ConfigError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}); start a new run") from None
     _check_header(path, data, cfg)
 
@@ -69,15 +108,24 @@ def load_checkpoint(path, cfg: Config, z_template: Gains, opt_template):
             data = {k: d[k] for k in d.files}
     except FileNotFoundError:
         raise ConfigError(f"--resume: {path} not found (no checkpoint yet: start a new run)") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    except UNREADABLE as e:
         raise ConfigError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}); start a new run") from None
     _check_header(path, data, cfg)
     names = free_names(z_template)
     leaves, tree = jax.tree_util.tree_flatten(opt_template)
     got = [data.get(f"opt_{i}") for i in range(len(leaves))]
     if (any(a is None or np.shape(a) != np.shape(b) for a, b in zip(got, leaves)) or f"opt_{len(leaves)}" in data
-            or any(f"z.{n}" not in data for n in names)):
+            or any(f"z.{n}" not in data or np.shape(data[f"z.{n}"]) != np.shape(getattr(z_template, n))
+                   for n in names)):
         raise ConfigError(f"--resume: the optimiser state in {path} does not match [tuning]")
-    opt_state = jax.tree_util.tree_unflatten(tree, [jnp.asarray(a) for a in got])
-    z = coordinates(**{n: np.asarray(data[f"z.{n}"], np.float64) for n in names})
-    return z, opt_state, int(data["iteration"]), json.loads(str(data["history"])), str(data["status"])
+    try:
+        iteration, history, status = int(data["iteration"]), json.loads(str(data["history"])), str(data["status"])
+        z = coordinates(**{n: np.asarray(data[f"z.{n}"], np.float64) for n in names})
+        opt_state = jax.tree_util.tree_unflatten(tree, [jnp.asarray(a) for a in got])
+    except UNREADABLE as e:
+        raise ConfigError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}); start a new run") from None
+    if not isinstance(history, list) or not 0 <= iteration <= len(history) + 1 or any(
+            not isinstance(h, dict) for h in history):
+        raise ConfigError(f"--resume: {path} holds an inconsistent history (iteration {iteration}, "
+                          f"{len(history) if isinstance(history, list) else '?'} records); start a new run")
+    return z, opt_state, iteration, history, status

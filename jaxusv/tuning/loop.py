@@ -8,10 +8,18 @@ region-keeping reference).  Then, in this order:
 - a non-finite cost, a non-finite or overflowing gradient (after any fallback), or a
   diverged trajectory stops the run (:class:`TuningStopped`, exit status 3);
 - region keeping: if the batch's in-region fraction after entry at z_it is more than
-  ``region_keeping`` below the configured initial gains', z_it is refused, the next
-  iterate is half-way back to the last accepted gains (no gradient step) and the
-  optimiser's steps are halved (a trust factor, doubled back by each acceptance);
-- otherwise z_it is *accepted* and the projected optimiser step is taken.
+  ``region_keeping`` below the configured initial gains', z_it is refused and the next
+  iterate is half-way back to the last accepted gains (no gradient step);
+- otherwise z_it is *accepted* and the projected optimiser step u is taken:
+
+  - ``region_step = "backtrack"`` (default): the step is checked on the same batch (common
+    random numbers, forward rollouts only) and halved, up to ``backtracks`` times, until the
+    new gains keep the region, are finite and diverge nowhere; a step that fails every
+    length is dropped (the gains stay where they are, the optimiser state has moved on).
+    The next iterate is then feasible on the batch its gradient came from, and refusals
+    are rare (a new batch that disagrees);
+  - ``region_step = "refuse"``: the step is taken unchecked; a refusal at the next
+    iteration halves the optimiser's steps (a trust factor, doubled back by each acceptance).
 
 The gains kept (``tuned_gains.toml``) are the last accepted ones: evaluated, finite, no
 diverged trajectory, region kept.  After the last step the final gains get the same check
@@ -95,6 +103,29 @@ def _region_ok(est: dict, ref: dict, tc: Tuning) -> bool:
     return est["keep"] >= ref["keep"] - tc.region_keeping
 
 
+def _feasible(s: dict, ref: dict, tc: Tuning) -> bool:
+    """Gains whose forward check ``s`` is finite, diverges nowhere and keeps the region against ``ref``."""
+    return bool(np.isfinite(s["cost"]) and s["n_diverged"] == 0 and _region_ok(s, ref, tc))
+
+
+def _backtrack(pb: Problem, z: Gains, updates, smp, ref: dict):
+    """(next z, the step fraction taken (0: dropped), rollouts spent): the projected step z + f u for
+    f = 1, 1/2, ..., 2^-backtracks, the longest one feasible on the batch ``smp``."""
+    import optax
+
+    tc, B = pb.tc, pb.tc.seeds_per_iteration
+    spent = 0
+    for k in range(tc.backtracks + 1):
+        f = 0.5 ** k
+        cand = project(pb.space, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: f * u, updates)))
+        if np.array_equal(flat(cand), flat(z)):
+            return z, f, spent  # the box leaves no step: nothing to check
+        spent += B
+        if _feasible(estimators.check(pb, [cand], smp)[0], ref, tc):
+            return cand, f, spent
+    return z, 0.0, spent
+
+
 def _done(pb: Problem, z: Gains, history: list) -> str:
     n = len(history)
     moved = float(np.max(np.abs(flat(z) - flat(pb.space.z0)))) if pb.n else 0.0
@@ -156,9 +187,13 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
             if _region_ok(est, ref, tc):
                 kept = z
                 rec["accepted"] = True
-                trust = min(1.0, 2.0 * trust)
                 updates, state = opt.update(est["grad"], state, z)
-                z = project(sp, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: trust * u, updates)))
+                if tc.region_step == "backtrack":
+                    z, rec["step_fraction"], extra = _backtrack(pb, z, updates, smp, ref)
+                    rec["rollouts"] += extra
+                else:
+                    trust = min(1.0, 2.0 * trust)
+                    z = project(sp, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: trust * u, updates)))
             else:  # region given up: half-way back to the last accepted gains, shorter steps from there
                 rec["accepted"] = False
                 trust = 0.5 * trust
@@ -178,9 +213,7 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
         if history:
             smp = training_samples(pb, it)
             final, ref = estimators.check(pb, [z, sp.z_config], smp)
-            final = {**final, "keep_initial": ref["keep"], "batch": it,
-                     "accepted": bool(np.isfinite(final["cost"]) and final["n_diverged"] == 0
-                                      and _region_ok(final, ref, tc))}
+            final = {**final, "keep_initial": ref["keep"], "batch": it, "accepted": _feasible(final, ref, tc)}
             if final["accepted"]:
                 kept = z
         status = _done(pb, kept, history)

@@ -50,7 +50,9 @@ def perturbed_vessels(nominal: Params, seed: int, indices, spread: float) -> vs.
     """Vessels with (n,) leaves: c_j (1 + spread u_j), u ~ U[-1, 1] on the hydrodynamic coefficients
     (vessel.HYDRODYNAMIC), drawn as Monte Carlo perturbation ``p = index`` of ``seed`` (jaxusv.montecarlo)."""
     idx = jnp.asarray(np.asarray(indices, np.int64).astype(np.int32))
-    out = _vessels(nominal, jnp.asarray(_spreads(spread)), jnp.asarray(seed, jnp.int32), idx)
+    # the seed as the Monte Carlo engine takes it (jax.random.key of an int64); int32 while it fits, the same key
+    seed = jnp.asarray(seed, jnp.int32 if seed < 2**31 else jnp.int64)
+    out = _vessels(nominal, jnp.asarray(_spreads(spread)), seed, idx)
     return jax.tree_util.tree_map(np.asarray, out)
 
 

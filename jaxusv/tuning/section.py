@@ -18,6 +18,10 @@ MODES = ("auto", "reverse", "forward", "fd", "es")
 FALLBACKS = ("fd", "es")
 OPTIMIZERS = ("adam", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
+#: The largest tuning.seed: the held-out Monte Carlo runs on seed 2**40 + seed, which must stay below 2**63.
+SEED_MAX = 2**63 - 1 - 2**40
+#: What the loop does with a step that would give up the region (docs/TUNING.md, "Region keeping").
+REGION_STEPS = ("backtrack", "refuse")
 
 
 def _opt(default, **meta):
@@ -41,6 +45,8 @@ class _Keys:
     barrier: bool = True                                       # the reference-speed barrier on eps
     barrier_margin: float = _opt(0.5, positive=True)           # eps <= margin x eps_max (docs/TUNING.md)
     region_keeping: float = _opt(0.05, nonnegative=True)       # max drop of the in-region fraction after entry
+    region_step: str = _opt("backtrack", choices=REGION_STEPS)  # backtrack: halve a step until it keeps the region
+    backtracks: int = _opt(3, nonnegative=True, maximum=30)     # halvings tried before a step is dropped
     optimizer: str = _opt("adam", choices=OPTIMIZERS)
     learning_rate: float = _opt(0.5, positive=True)            # log-gain: 0.5 is a 65 % step
     schedule: str = _opt("cosine", choices=SCHEDULES)
@@ -50,7 +56,7 @@ class _Keys:
     seeds_per_iteration: int = _opt(8, positive=True)
     horizon: Optional[float] = _opt(None, positive=True)       # s; default simulation.t_final
     perturbation: float = _opt(0.1, nonnegative=True)          # relative uniform spread, hydrodynamic coefficients
-    seed: Optional[int] = _opt(None, nonnegative=True)         # default simulation.seed
+    seed: Optional[int] = _opt(None, nonnegative=True, maximum=SEED_MAX)  # default simulation.seed
     fd_step: float = _opt(0.05, positive=True)
     stability_margin: float = _opt(0.98, positive=True)
     checkpoint_every: int = _opt(5, positive=True)
@@ -113,6 +119,9 @@ class Tuning(_Keys):
             T = getattr(self, key)
             if T is not None and abs(T / sim.dt - round(T / sim.dt)) > 1e-6 * max(1.0, T / sim.dt):
                 raise ConfigError(f"tuning.{key}: {T:g} s must be a whole number of dt = {sim.dt:g} s steps")
+        if self.seed is None and sim.seed > SEED_MAX:
+            raise ConfigError(f"simulation.seed: tuning draws its held-out samples from 2**40 + seed; with a "
+                              f"[tuning] section it must be <= {SEED_MAX} (or set tuning.seed)", key="simulation.seed")
         if self.mode in ("auto", "fd", "es") and self.fd_step > 1.0:
             raise ConfigError(f"tuning.fd_step: {self.fd_step:g} is a step in log-gain; must be <= 1")
         feasible = (all(0.0 < s < R for s, R in zip(ctl.sigma, cfg.region.bounds()))
@@ -124,6 +133,11 @@ class Tuning(_Keys):
 
             space(cfg, self)  # initial values inside the feasible box
             check_work(cfg, self)  # what cannot finish or fit is refused before anything compiles
+        for key in ("horizon", "eval_horizon"):  # after the size check, which names a run that cannot finish
+            T = getattr(self, key)
+            if T is not None and T > sim.t_final * (1 + 1e-12):
+                raise ConfigError(f"tuning.{key}: {T:g} s is longer than the scenario, simulation.t_final = "
+                                  f"{sim.t_final:g} s; shorten it or raise simulation.t_final", key=f"tuning.{key}")
 
     def to_dict(self) -> dict:
         out = {"free": list(self.free)}
@@ -138,5 +152,10 @@ config_mod.EXTRA_SECTIONS["tuning"] = Tuning
 
 
 def section(cfg: Config) -> Tuning:
-    """The config's [tuning] section (defaults if absent)."""
-    return cfg.extra.get("tuning", Tuning())
+    """The config's [tuning] section; without one, its defaults, checked against ``cfg`` like a
+    written section (so a config the written defaults would refuse is refused here too)."""
+    if "tuning" in cfg.extra:
+        return cfg.extra["tuning"]
+    tc = Tuning()
+    tc.check(cfg)
+    return tc

@@ -110,7 +110,11 @@ def check_work(cfg: Config, tc: Tuning) -> Work:
     w = estimate(cfg, tc)
     if w.total > tc.max_steps:
         term = "held_out" if w.held_out > w.training + w.search else "training"
-        key = _culprit(cfg, tc, term)
+        key = "tuning.max_steps" if w.total <= Tuning.max_steps else _culprit(cfg, tc, term)
+        if key == "tuning.max_steps":  # the run is no larger than the default bound allows: the bound is the culprit
+            raise ConfigError(f"tuning.max_steps: this tuning run needs {w.describe()}; more than tuning.max_steps = "
+                              f"{tc.max_steps:.3g}: raise tuning.max_steps (default {Tuning.max_steps:.3g}) or "
+                              f"shorten the run", key=key)
         raise ConfigError(f"{key}: this tuning run needs {w.describe()}; more than tuning.max_steps = "
                           f"{tc.max_steps:.3g}: shorten it (or raise tuning.max_steps)", key=key)
     ram = physical_memory()
