@@ -42,7 +42,9 @@ def test_defaults_and_round_trip():
 
 @pytest.mark.parametrize("changes, culprit", [
     ({"tuning.bogus": 1}, "tuning.bogus"),
-    ({"tuning.free": ["beta", "kp"]}, "tuning.free"),
+    ({"tuning.free": ["beta", 3]}, "tuning.free"),
+    ({"tuning.bounds": {"eps": [1.0, 0.5]}}, "tuning.bounds.eps"),
+    ({"tuning.bounds": {"kd": [1.0, 2.0]}}, "tuning.bounds.kd"),            # not a free param
     ({"tuning.mode": "adjoint"}, "tuning.mode"),
     ({"tuning.w": [1.0, 1.0]}, "tuning.w"),
     ({"tuning.stability_margin": 1.0}, "tuning.stability_margin"),
@@ -60,6 +62,25 @@ def test_config_errors_name_the_key(changes, culprit):
     with pytest.raises(ConfigError) as e:
         _cfg(**changes)
     assert str(e.value).startswith(culprit), str(e.value)
+
+
+def test_a_builtin_law_tunes_only_its_tunable_gains():
+    """Names outside TUNABLE may be a user law's (given to jaxusv.tuning.run): refused once the law is known."""
+    cfg = _cfg(**{"tuning.free": ["beta", "kp"]})
+    with pytest.raises(ConfigError) as e:
+        tu.problem(cfg)
+    assert str(e.value).startswith("tuning.free: ") and "'kp'" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_bounds_narrow_the_box_of_a_builtin_gain():
+    cfg = _cfg(**{"tuning.barrier": False, "tuning.bounds": {"eps": [1.0, 10.0], "beta": [[5, 5, 500], [20, 20, 1050]]}})
+    sp = tu.problem(cfg).space
+    np.testing.assert_allclose([sp.lo.eps, sp.hi.eps], [np.log(1.0 / 5.0), np.log(2.0)], rtol=1e-12)
+    np.testing.assert_allclose(np.exp(sp.lo.beta) * [10.0, 10.0, 1000.0], [5.0, 5.0, 500.0], rtol=1e-12)
+    np.testing.assert_allclose(sp.hi.beta[:2], np.log(2.0), rtol=1e-12)
+    assert sp.hi.beta[2] <= np.log(1.05) + 1e-12  # the tighter of the bound and the R13 box
+    with pytest.raises(ConfigError, match=r"^tuning.bounds.eps: the initial value \[?5"):
+        tu.problem(_cfg(**{"tuning.barrier": False, "tuning.bounds": {"eps": [6.0, 10.0]}}))
 
 
 def test_lag_allows_continuous_mode():

@@ -18,7 +18,7 @@ import numpy as np
 from .. import io
 from ..config import Config, ConfigError
 from ..model.control import Gains
-from .space import coordinates, free_names
+from .space import coordinates_like, free_names, leaf
 
 FORMAT = 2
 #: Keys that may change between a checkpoint and its resume.
@@ -38,7 +38,7 @@ def save_checkpoint(path, cfg: Config, z: Gains, opt_state, iteration: int, hist
     leaves = jax.tree_util.tree_leaves(opt_state)
     arrays = {"format": np.asarray(FORMAT), "iteration": np.asarray(iteration), "status": np.asarray(status),
               "history": np.asarray(json.dumps(io.jsonable(history))), "fingerprint": np.asarray(fingerprint(cfg)),
-              **{f"z.{name}": np.asarray(getattr(z, name)) for name in free_names(z)},
+              **{f"z.{name}": np.asarray(leaf(z, name)) for name in free_names(z)},
               **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}}
     io.atomic_write(path, lambda f: np.savez(f, **arrays))
 
@@ -115,12 +115,12 @@ def load_checkpoint(path, cfg: Config, z_template: Gains, opt_template):
     leaves, tree = jax.tree_util.tree_flatten(opt_template)
     got = [data.get(f"opt_{i}") for i in range(len(leaves))]
     if (any(a is None or np.shape(a) != np.shape(b) for a, b in zip(got, leaves)) or f"opt_{len(leaves)}" in data
-            or any(f"z.{n}" not in data or np.shape(data[f"z.{n}"]) != np.shape(getattr(z_template, n))
+            or any(f"z.{n}" not in data or np.shape(data[f"z.{n}"]) != np.shape(leaf(z_template, n))
                    for n in names)):
         raise ConfigError(f"--resume: the optimiser state in {path} does not match [tuning]")
     try:
         iteration, history, status = int(data["iteration"]), json.loads(str(data["history"])), str(data["status"])
-        z = coordinates(**{n: np.asarray(data[f"z.{n}"], np.float64) for n in names})
+        z = coordinates_like(z_template, {n: np.asarray(data[f"z.{n}"], np.float64) for n in names})
         opt_state = jax.tree_util.tree_unflatten(tree, [jnp.asarray(a) for a in got])
     except UNREADABLE as e:
         raise ConfigError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}); start a new run") from None

@@ -38,7 +38,7 @@ from . import estimators
 from .checkpoint import load_checkpoint, save_checkpoint
 from .objective import Problem, training_samples
 from .section import Tuning
-from .space import as_lists, coordinates, flat, gains_dict, project
+from .space import as_lists, coordinates_like, flat, gains_dict, project
 
 #: Exit status of ``jaxusv tune`` when a non-finite loss or gradient stopped the run.
 EXIT_NONFINITE = 3
@@ -75,8 +75,8 @@ class TuneResult(NamedTuple):
     final_check: Optional[dict] = None  # the final gains on one more batch (None: no iterations)
 
 
-def _z(record) -> Gains:
-    return coordinates(**{k: np.asarray(v, np.float64) for k, v in record["z"].items()})
+def _z(record, like) -> Gains:
+    return coordinates_like(like, {k: np.asarray(v, np.float64) for k, v in record["z"].items()})
 
 
 def _norm(g: Gains) -> float:
@@ -149,7 +149,7 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
         z, state, start, history, _ = load_checkpoint(checkpoint_path, pb.cfg, sp.z0, state)
         history = [h for h in history if not h.get("failed")][:start]  # a stopped run retries its bad iteration
     accepted = [h for h in history if h.get("accepted")]
-    kept = _z(accepted[-1]) if accepted else sp.z0
+    kept = _z(accepted[-1], sp.z0) if accepted else sp.z0
     trust = history[-1].get("trust", 1.0) if history else 1.0  # step scale: halved by a region refusal, doubled back
     bar = None
     if progress:

@@ -22,13 +22,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..model.control import Gains
 from ..sim.batch import batch_axes, batched_rollout
 from ..sim.rollout import Params, Settings, rollout
 from .barrier import Barrier, eps_barrier
 from .samples import Samples, samples
-from .section import Tuning, section
+from .section import TUNABLE, Tuning, section
 from .space import Space, free_names, space, with_gains
 
 
@@ -122,6 +122,10 @@ def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1) -> Pro
     from ..sim.scenario import params
 
     tc = tc if tc is not None else section(cfg)
+    if not tc.builtin_free:
+        bad = next(g for g in tc.free if g not in TUNABLE)
+        raise ConfigError(f"tuning.free: {bad!r} is not a tunable gain of the built-in law {cfg.controller.law!r} "
+                          f"(tunable: {', '.join(TUNABLE)})", key="tuning.free")
     horizon = tc.horizon if tc.horizon is not None else cfg.simulation.t_final
     base = params(cfg)
     wt = Weights(np.asarray(tc.w, np.float64), np.asarray(tc.lambda_region, np.float64),

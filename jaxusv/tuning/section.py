@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Mapping, Optional
 
+import numpy as np
+
 from .. import config as config_mod
 from ..config import Config, ConfigError
 from ..model import stability
@@ -68,27 +70,56 @@ class _Keys:
     max_steps: float = _opt(1e11, positive=True)               # trajectory-steps a run may take (.work)
 
 
+def _bounds(name: str, raw) -> tuple:
+    """``[tuning.bounds]``: {param: [lo, hi]} (numbers, or lists per element) as ((param, lo, hi), ...)."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{name}.bounds: expected a table of param = [lo, hi], got {raw!r}", key=f"{name}.bounds")
+    out = []
+    for param, box in raw.items():
+        where = f"{name}.bounds.{param}"
+        if not (isinstance(box, (list, tuple)) and len(box) == 2):
+            raise ConfigError(f"{where}: expected [lo, hi] (numbers, or lists per element), got {box!r}", key=where)
+        try:
+            lo, hi = (np.asarray(b, np.float64) for b in box)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected [lo, hi] of numbers, got {box!r}", key=where) from None
+        if lo.ndim > 1 or hi.ndim > 1 or np.isnan(lo).any() or np.isnan(hi).any() or not np.all(lo < hi):
+            raise ConfigError(f"{where}: expected lo < hi (numbers, or lists per element), got {box!r}", key=where)
+        out.append((str(param), lo.tolist(), hi.tolist()))
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class Tuning(_Keys):
     free: tuple = TUNABLE
+    bounds: tuple = ()  # ((param, lo, hi), ...) from [tuning.bounds], in the param's units
 
     @classmethod
     def from_table(cls, name: str, raw: Mapping) -> "Tuning":
         raw = dict(raw)
-        allowed = ["free"] + [config_mod.key_name(f) for f in dataclasses.fields(_Keys)]
+        allowed = ["free", "bounds"] + [config_mod.key_name(f) for f in dataclasses.fields(_Keys)]
         for key in raw:
             if key not in allowed:
                 raise ConfigError(f"{name}.{key}: unknown key; allowed keys in [{name}]: {', '.join(allowed)}")
         free = raw.pop("free", cls.free)
         if isinstance(free, str):
             free = [free]
-        if not isinstance(free, (list, tuple)) or not free or any(g not in TUNABLE for g in free):
-            raise ConfigError(f"{name}.free: expected a non-empty list of {list(TUNABLE)}, got {free!r}")
+        if (not isinstance(free, (list, tuple)) or not free
+                or any(not isinstance(g, str) or not g.isidentifier() for g in free)):
+            raise ConfigError(f"{name}.free: expected a non-empty list of param names (the built-in laws: "
+                              f"{list(TUNABLE)}), got {free!r}")
         if len(set(free)) != len(free):
             raise ConfigError(f"{name}.free: repeated gain in {free!r}")
+        bounds = _bounds(name, raw.pop("bounds", {}))
+        for param, _, _ in bounds:
+            if param not in free:
+                raise ConfigError(f"{name}.bounds.{param}: not a free param (tuning.free = {list(free)})",
+                                  key=f"{name}.bounds.{param}")
         base = config_mod.parse_section(name, _Keys, raw)
         values = {f.name: getattr(base, f.name) for f in dataclasses.fields(_Keys)}
-        tc = cls(free=tuple(g for g in TUNABLE if g in free), **values)
+        # the built-in laws' gains in Gains._fields order (the order of every coordinate vector); a user law's as given
+        free = tuple(g for g in TUNABLE if g in free) if set(free) <= set(TUNABLE) else tuple(free)
+        tc = cls(free=free, bounds=bounds, **values)
         if not tc.stability_margin < 1.0:
             raise ConfigError(f"{name}.stability_margin: must lie in (0, 1), got {tc.stability_margin!r}")
         if not tc.perturbation < 1.0:
@@ -127,7 +158,9 @@ class Tuning(_Keys):
         feasible = (all(0.0 < s < R for s, R in zip(ctl.sigma, cfg.region.bounds()))
                     and all(0.0 <= o <= 1.0 for o in ctl.omega)
                     and min(stability.inertias(cfg.vessel.params())) > 0)
-        if feasible:  # otherwise Config.check names the culprit
+        # a built-in law's gains: their model-derived box and the run's size are checked here; the params of a
+        # user law (controller.law = "module:attribute", or a Law given to jaxusv.tuning.run) when the law is known
+        if feasible and self.builtin_free and ctl.law in ("rc", "nttc"):  # otherwise Config.check names the culprit
             from .space import space
             from .work import check_work
 
@@ -139,8 +172,19 @@ class Tuning(_Keys):
                 raise ConfigError(f"tuning.{key}: {T:g} s is longer than the scenario, simulation.t_final = "
                                   f"{sim.t_final:g} s; shorten it or raise simulation.t_final", key=f"tuning.{key}")
 
+    @property
+    def builtin_free(self) -> bool:
+        """Whether every free name is a built-in law's tunable gain (``TUNABLE``)."""
+        return set(self.free) <= set(TUNABLE)
+
+    def bound(self, param: str):
+        """(lo, hi) of ``[tuning.bounds]`` for ``param``, or None."""
+        return next(((lo, hi) for p, lo, hi in self.bounds if p == param), None)
+
     def to_dict(self) -> dict:
         out = {"free": list(self.free)}
+        if self.bounds:
+            out["bounds"] = {p: [lo, hi] for p, lo, hi in self.bounds}
         for f in dataclasses.fields(_Keys):
             v = getattr(self, f.name)
             if v is not None:

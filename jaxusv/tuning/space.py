@@ -41,21 +41,42 @@ AXES = ("u", "v", "r")
 
 
 def coordinates(**leaves) -> Gains:
-    """A coordinate pytree: ``Gains`` with the given fields and ``None`` elsewhere."""
+    """A coordinate pytree of the built-in laws: ``Gains`` with the given fields and ``None`` elsewhere."""
     return Gains(**{name: leaves.get(name) for name in Gains._fields})
 
 
-def free_names(z: Gains) -> tuple:
-    """The free gains of a coordinate pytree, in ``Gains._fields`` order."""
-    return tuple(name for name in Gains._fields if getattr(z, name) is not None)
+def coordinates_like(params, leaves: dict):
+    """A coordinate pytree shaped like a law's ``params`` (a NamedTuple: ``None`` for the fixed
+    entries; a dict: only the free ones), holding ``leaves`` {name: array}."""
+    if isinstance(params, dict):
+        return {name: leaves[name] for name in params if name in leaves}
+    return type(params)(**{name: leaves.get(name) for name in params._fields})
 
 
-def labels(z: Gains) -> tuple:
-    """One name per scalar coordinate, in flattening order: ("eps", "beta_u", ..., "ks_r")."""
+def leaf(z, name: str):
+    """The entry ``name`` of a coordinate or params pytree (dict or NamedTuple)."""
+    return z[name] if isinstance(z, dict) else getattr(z, name)
+
+
+def free_names(z) -> tuple:
+    """The free entries of a coordinate pytree, in its flattening order (``Gains._fields`` order
+    for the built-in laws, sorted names for a dict)."""
+    if isinstance(z, dict):
+        return tuple(sorted(z))
+    return tuple(name for name in z._fields if getattr(z, name) is not None)
+
+
+def labels(z) -> tuple:
+    """One name per scalar coordinate, in flattening order: ("eps", "beta_u", ..., "ks_r");
+    a (3,) entry is labelled by the axes u, v, r, any other by its flat index."""
     out = []
     for name in free_names(z):
-        n = np.size(getattr(z, name))
-        out += [name] if np.ndim(getattr(z, name)) == 0 else [f"{name}_{AXES[i]}" for i in range(n)]
+        x = leaf(z, name)
+        n = np.size(x)
+        if np.ndim(x) == 0:
+            out += [name]
+        else:
+            out += [f"{name}_{AXES[i] if n == 3 and np.ndim(x) == 1 else i}" for i in range(n)]
     return tuple(out)
 
 
@@ -73,9 +94,9 @@ def to_host(z: Gains) -> Gains:
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), z)
 
 
-def as_lists(z: Gains) -> dict:
+def as_lists(z) -> dict:
     """{name: float or list} of the free leaves (history.json, summary.json)."""
-    return {name: np.asarray(getattr(z, name), np.float64).tolist() for name in free_names(z)}
+    return {name: np.asarray(leaf(z, name), np.float64).tolist() for name in free_names(z)}
 
 
 class Space(NamedTuple):
@@ -88,6 +109,7 @@ class Space(NamedTuple):
     eps_max: float          # upper bound on eps: barrier_margin x the reference-speed barrier; inf when off
     z_config: Gains         # the configured initial gains (= z0 unless eps started above the barrier):
                             # the reference of region keeping and of the held-out comparison
+    linear: tuple = ()      # the free entries in linear coordinates (g = a + z): a user law's non-positive params
 
     @property
     def free(self) -> tuple:
@@ -165,10 +187,70 @@ def space(cfg: Config, tc: Tuning, eps_max: float = math.inf) -> Space:
         parts["eps"] = tuple(np.float64(x) for x in (e0, z0, z0 - span, min(z0 + span, cap)))
     if "ks" in tc.free:
         parts["ks"] = _ks(tc, g0["ks"], ks_min, span)
+    for name, p in list(parts.items()):
+        parts[name] = _boxed(tc, name, *p)
     pick = lambda k: coordinates(**{name: np.asarray(p[k], np.float64) for name, p in parts.items()})
     z0 = pick(1)
     z_config = z0._replace(eps=np.float64(0.0)) if "eps" in parts else z0
     return Space(pick(0), z0, pick(2), pick(3), np.asarray(b, np.float64), ks_min, float(eps_max), z_config)
+
+
+def _box(tc: Tuning, name: str, shape) -> tuple:
+    """[tuning.bounds] of ``name`` as two arrays of ``shape`` (None: no bounds given)."""
+    b = tc.bound(name)
+    if b is None:
+        return None
+    try:
+        return tuple(np.broadcast_to(np.asarray(v, np.float64), shape).copy() for v in b)
+    except ValueError:
+        raise ConfigError(f"tuning.bounds.{name}: [lo, hi] must be numbers or lists of {int(np.prod(shape))} "
+                          f"(the param's shape {tuple(shape)}), got {list(b)}", key=f"tuning.bounds.{name}") from None
+
+
+def _boxed(tc: Tuning, name: str, anchor, z0, lo, hi, linear: bool = False) -> tuple:
+    """(anchor, z0, lo, hi) with the box intersected with [tuning.bounds] (in the param's units)."""
+    box = _box(tc, name, np.shape(anchor))
+    if box is None:
+        return anchor, z0, lo, hi
+    a = np.asarray(anchor, np.float64)
+    g0 = a + z0 if linear else a * np.exp(z0)
+    if not (np.all(box[0] <= g0 * (1 + 1e-12)) and np.all(g0 <= box[1] * (1 + 1e-12))):
+        raise ConfigError(f"tuning.bounds.{name}: the initial value {np.round(g0, 6).tolist()} lies outside "
+                          f"[{box[0].tolist()}, {box[1].tolist()}]", key=f"tuning.bounds.{name}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b_lo = box[0] - a if linear else np.where(box[0] > 0, np.log(np.maximum(box[0], 1e-300) / a), -np.inf)
+        b_hi = box[1] - a if linear else np.log(box[1] / a)
+    return anchor, z0, np.maximum(lo, b_lo), np.minimum(hi, b_hi)
+
+
+def law_space(law_name: str, params, tc: Tuning) -> Space:
+    """The box of ``tc.free`` for a user law's ``params`` (a dict or NamedTuple of arrays): an entry
+    whose elements are all > 0 tunes in log coordinates, g = g0 exp(z), within a factor ``GAIN_SPAN``
+    of its initial value; any other entry linearly, g = g0 + z (z in the param's units, unbounded);
+    ``[tuning.bounds]`` narrows either.  The model-derived bounds (R7, R12/R13, the barrier) belong to
+    the built-in laws; a user law is guarded by these boxes, the explosion test and the fallback."""
+    names = tuple(params) if isinstance(params, dict) else tuple(params._fields)
+    unknown = [n for n in tc.free if n not in names]
+    if unknown:
+        raise ConfigError(f"tuning.free: law {law_name!r} has no param {unknown[0]!r}; its params: "
+                          f"{', '.join(names)}", key="tuning.free")
+    span = math.log(GAIN_SPAN)
+    parts, linear = {}, []
+    for name in tc.free:
+        g0 = np.asarray(leaf(params, name), np.float64)
+        if not np.all(np.isfinite(g0)):
+            raise ConfigError(f"tuning.free: param {name!r} of law {law_name!r} is not finite ({g0.tolist()})",
+                              key="tuning.free")
+        lin = not np.all(g0 > 0)
+        if lin:
+            linear.append(name)
+            parts[name] = _boxed(tc, name, g0, np.zeros_like(g0), np.full_like(g0, -np.inf), np.full_like(g0, np.inf),
+                                 linear=True)
+        else:
+            parts[name] = _boxed(tc, name, g0, np.zeros_like(g0), np.full_like(g0, -span), np.full_like(g0, span))
+    pick = lambda k: coordinates_like(params, {n: np.asarray(p[k], np.float64) for n, p in parts.items()})
+    z0 = pick(1)
+    return Space(pick(0), z0, pick(2), pick(3), None, None, math.inf, z0, tuple(linear))
 
 
 def project(sp: Space, z) -> Gains:
@@ -176,16 +258,23 @@ def project(sp: Space, z) -> Gains:
     return jax.tree_util.tree_map(lambda x, lo, hi: np.clip(np.asarray(x, np.float64), lo, hi), z, sp.lo, sp.hi)
 
 
-def with_gains(gains: Gains, anchor: Gains, z: Gains) -> Gains:
-    """``gains`` with each free leaf set to anchor * exp(z) (z leaves of the gain's shape, or with a leading axis)."""
-    return gains._replace(**{name: getattr(anchor, name) * jnp.exp(getattr(z, name)) for name in free_names(z)})
+def with_gains(gains, anchor, z, linear: tuple = ()):
+    """``gains`` (a law's params) with each free entry set to anchor * exp(z), or anchor + z for the
+    entries named in ``linear`` (z leaves of the entry's shape, or with a leading axis)."""
+    values = {name: leaf(anchor, name) + leaf(z, name) if name in linear else leaf(anchor, name) * jnp.exp(leaf(z, name))
+              for name in free_names(z)}
+    return {**gains, **values} if isinstance(gains, dict) else gains._replace(**values)
 
 
-def gains_dict(sp: Space, base: Gains, z) -> dict:
-    """{"beta": [...], "eps": x, "ks": [...]} of coordinates z (free and fixed), as floats."""
-    g = with_gains(base, sp.anchor, jax.tree_util.tree_map(jnp.asarray, z))
-    return {"beta": [float(x) for x in np.asarray(g.beta)], "eps": float(np.asarray(g.eps)),
-            "ks": [float(x) for x in np.asarray(g.ks)]}
+def gains_dict(sp: Space, base, z) -> dict:
+    """The params of coordinates z (free and fixed), as floats: {"beta": [...], "eps": x, "ks": [...]}
+    for the built-in laws, {name: float or list} of every param for a user law."""
+    g = with_gains(base, sp.anchor, jax.tree_util.tree_map(jnp.asarray, z), sp.linear)
+    if isinstance(g, Gains):
+        return {"beta": [float(x) for x in np.asarray(g.beta)], "eps": float(np.asarray(g.eps)),
+                "ks": [float(x) for x in np.asarray(g.ks)]}
+    names = tuple(g) if isinstance(g, dict) else tuple(g._fields)
+    return {name: np.asarray(leaf(g, name), np.float64).tolist() for name in names}
 
 
 def stack(zs) -> Gains:
