@@ -112,7 +112,7 @@ def test_a_run_that_cannot_finish_is_refused_with_its_estimate(changes, culprit)
 def test_a_reverse_pass_that_cannot_fit_is_refused(monkeypatch):
     cfg = _cfg(**{"tuning.mode": "reverse", "tuning.horizon": 10.0})
     w = tu.work.estimate(cfg, cfg.extra["tuning"])
-    assert w.reverse_bytes > 0 and w.per_iteration == 2 * 8
+    assert w.reverse_bytes > 0 and w.per_iteration == (1 + 1 + 1 + tu.Tuning.backtracks) * 8
     monkeypatch.setattr(tu.work, "physical_memory", lambda: w.reverse_bytes)  # half of it is the limit
     with pytest.raises(ConfigError, match="reverse pass of 8 trajectories x 2,000 steps") as e:
         _cfg(**{"tuning.mode": "reverse", "tuning.horizon": 10.0})
@@ -428,11 +428,17 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
         assert (out / f).is_file(), f
     s = json.loads((out / "summary.json").read_text())
     history = json.loads((out / "history.json").read_text())
-    # fd: 3 rollouts per sample, plus the initial gains on the same batch (region-keeping reference)
-    assert [h["rollouts"] for h in history] == [2 * 3 + 2] * 2 and [h["estimator"] for h in history] == ["fd"] * 2
-    assert s["iterations"] == 2 and s["rollouts"] == 16 and s["random_search"]["candidates"] == 16 // 2
-    w = tu.work.estimate(load_config(path), load_config(path).extra["tuning"])  # the size estimate counts the same
-    assert w.per_iteration * 2 == s["rollouts"] and w.training_steps == 200 and w.held_out == 3 * 3 * 200
+    # fd: 3 rollouts per sample, plus the initial gains on the same batch (region-keeping reference), plus
+    # one batch per step length the backtracking step checked (f = 1, 1/2, ...; 0: all backtracks + 1 failed)
+    assert [h["rollouts"] for h in history] == [2 * 3 + 2 + 2 * h["step_checks"] for h in history]
+    assert all(h["step_checks"] >= 1 and (h["step_fraction"] == 0.5 ** (h["step_checks"] - 1) or
+                                         h["step_fraction"] == 0.0) for h in history)
+    assert [h["estimator"] for h in history] == ["fd"] * 2
+    budget = sum(h["rollouts"] for h in history)
+    assert s["iterations"] == 2 and s["rollouts"] == budget and s["random_search"]["candidates"] == budget // 2
+    w = tu.work.estimate(load_config(path), load_config(path).extra["tuning"])  # the size estimate bounds it
+    assert w.per_iteration == 2 * 3 + 2 + 2 * (tu.Tuning.backtracks + 1) and 2 * w.per_iteration >= budget
+    assert w.training_steps == 200 and w.held_out == 3 * 3 * 200
     assert s["work_estimate"]["per_iteration"] == w.per_iteration and s["work_estimate"]["total"] == w.total
     # the paired difference and its Student-t interval, recomputed from the per-trajectory costs
     paired = s["held_out"]["paired"]["tuned"]["cost"]

@@ -109,21 +109,20 @@ def _feasible(s: dict, ref: dict, tc: Tuning) -> bool:
 
 
 def _backtrack(pb: Problem, z: Gains, updates, smp, ref: dict):
-    """(next z, the step fraction taken (0: dropped), rollouts spent): the projected step z + f u for
-    f = 1, 1/2, ..., 2^-backtracks, the longest one feasible on the batch ``smp``."""
+    """(next z, the step fraction taken (0: dropped), step lengths checked): the projected step z + f u
+    for f = 1, 1/2, ..., 2^-backtracks, the longest one feasible on the batch ``smp`` (one forward
+    batch per length checked)."""
     import optax
 
-    tc, B = pb.tc, pb.tc.seeds_per_iteration
-    spent = 0
+    tc = pb.tc
     for k in range(tc.backtracks + 1):
         f = 0.5 ** k
         cand = project(pb.space, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: f * u, updates)))
         if np.array_equal(flat(cand), flat(z)):
-            return z, f, spent  # the box leaves no step: nothing to check
-        spent += B
+            return z, f, k  # the box leaves no step: nothing to check
         if _feasible(estimators.check(pb, [cand], smp)[0], ref, tc):
-            return cand, f, spent
-    return z, 0.0, spent
+            return cand, f, k + 1
+    return z, 0.0, tc.backtracks + 1
 
 
 def _done(pb: Problem, z: Gains, history: list) -> str:
@@ -189,8 +188,8 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
                 rec["accepted"] = True
                 updates, state = opt.update(est["grad"], state, z)
                 if tc.region_step == "backtrack":
-                    z, rec["step_fraction"], extra = _backtrack(pb, z, updates, smp, ref)
-                    rec["rollouts"] += extra
+                    z, rec["step_fraction"], rec["step_checks"] = _backtrack(pb, z, updates, smp, ref)
+                    rec["rollouts"] += rec["step_checks"] * tc.seeds_per_iteration
                 else:
                     trust = min(1.0, 2.0 * trust)
                     z = project(sp, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: trust * u, updates)))

@@ -3,9 +3,10 @@
 Work is counted in trajectory-steps (one rollout of one trajectory over one step of dt), with the
 rollouts as ``history.json`` counts them (a pathwise rollout carries its derivative), an upper bound:
 
-- training: ``iterations`` x (the estimator's rollouts + B for the initial gains on the same batch)
-  x the training steps, plus the final check (2 B); ``auto`` is counted as if every iteration fell
-  back to its zeroth-order estimator;
+- training: ``iterations`` x (the estimator's rollouts + B for the initial gains on the same batch
+  + B per step length the backtracking step may check) x the training steps, plus the final check
+  (2 B); ``auto`` is counted as if every iteration fell back to its zeroth-order estimator and every
+  step were halved ``backtracks`` times;
 - random search: the same number of rollouts (the tuner's budget), at the training horizon;
 - held-out: ``eval_trajectories`` x (initial, tuned, random search) x the evaluation steps.
 
@@ -61,7 +62,8 @@ def estimate(cfg: Config, tc: Tuning) -> Work:
     B = tc.seeds_per_iteration
     zeroth = {"fd": 2 * n + 1, "es": 2 * (tc.es_directions or n) + 1}
     rollouts = {"reverse": 1, "forward": 1, **zeroth, "auto": 1 + zeroth[tc.fallback]}[tc.mode]
-    per_it = (rollouts + 1) * B
+    checks = 1 + tc.backtracks if tc.region_step == "backtrack" else 0  # step lengths checked, at most
+    per_it = (rollouts + 1 + checks) * B
     N = _steps(tc.horizon if tc.horizon is not None else sim.t_final, sim.dt)
     N_eval = _steps(tc.eval_horizon if tc.eval_horizon is not None else sim.t_final, sim.dt)
     budget = tc.iterations * per_it
