@@ -27,7 +27,8 @@ from .pipeline import TuningResult, run
 from .outputs import gains_fragment, toml_text, tuned_config, write_text
 from .samples import HELD_OUT_OFFSET, SEARCH_OFFSET, Samples, perturbed_vessels, samples
 from .section import FALLBACKS, MODES, OPTIMIZERS, SCHEDULES, TUNABLE, Tuning, section
-from .space import (AXES, GAIN_SPAN, KS_MAX_FACTOR, Space, as_lists, beta_bound, coordinates, flat, free_names,
+from .space import (AXES, GAIN_SPAN, KS_MAX_FACTOR, Linear, Space, as_lists, beta_bound, coordinates, coordinates_like,
+                    flat, free_names, law_space,
                     gains_dict, initial_gains, labels, project, space, stack, to_host, unflat, with_gains)
 
 __all__ = ["run", "TuningResult", "Tuning", "TUNABLE", "Space", "Problem", "TuneResult", "TuningStopped", "space", "problem",

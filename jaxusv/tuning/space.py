@@ -94,9 +94,25 @@ def to_host(z: Gains) -> Gains:
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), z)
 
 
+@jax.tree_util.register_pytree_node_class
+class Linear:
+    """The anchor of an entry in linear coordinates, g = value + z (a pytree node: its kind is static)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def tree_flatten(self):
+        return (self.value,), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(children[0])
+
+
 def as_lists(z) -> dict:
     """{name: float or list} of the free leaves (history.json, summary.json)."""
-    return {name: np.asarray(leaf(z, name), np.float64).tolist() for name in free_names(z)}
+    plain = lambda x: x.value if isinstance(x, Linear) else x
+    return {name: np.asarray(plain(leaf(z, name)), np.float64).tolist() for name in free_names(z)}
 
 
 class Space(NamedTuple):
@@ -109,7 +125,7 @@ class Space(NamedTuple):
     eps_max: float          # upper bound on eps: barrier_margin x the reference-speed barrier; inf when off
     z_config: Gains         # the configured initial gains (= z0 unless eps started above the barrier):
                             # the reference of region keeping and of the held-out comparison
-    linear: tuple = ()      # the free entries in linear coordinates (g = a + z): a user law's non-positive params
+    linear: tuple = ()      # the free entries in linear coordinates (anchor Linear(g0), g = g0 + z)
 
     @property
     def free(self) -> tuple:
@@ -250,7 +266,9 @@ def law_space(law_name: str, params, tc: Tuning) -> Space:
             parts[name] = _boxed(tc, name, g0, np.zeros_like(g0), np.full_like(g0, -span), np.full_like(g0, span))
     pick = lambda k: coordinates_like(params, {n: np.asarray(p[k], np.float64) for n, p in parts.items()})
     z0 = pick(1)
-    return Space(pick(0), z0, pick(2), pick(3), None, None, math.inf, z0, tuple(linear))
+    anchor = coordinates_like(params, {n: Linear(np.asarray(p[0], np.float64)) if n in linear
+                                       else np.asarray(p[0], np.float64) for n, p in parts.items()})
+    return Space(anchor, z0, pick(2), pick(3), None, None, math.inf, z0, tuple(linear))
 
 
 def project(sp: Space, z) -> Gains:
@@ -258,18 +276,21 @@ def project(sp: Space, z) -> Gains:
     return jax.tree_util.tree_map(lambda x, lo, hi: np.clip(np.asarray(x, np.float64), lo, hi), z, sp.lo, sp.hi)
 
 
-def with_gains(gains, anchor, z, linear: tuple = ()):
-    """``gains`` (a law's params) with each free entry set to anchor * exp(z), or anchor + z for the
-    entries named in ``linear`` (z leaves of the entry's shape, or with a leading axis)."""
-    values = {name: leaf(anchor, name) + leaf(z, name) if name in linear else leaf(anchor, name) * jnp.exp(leaf(z, name))
-              for name in free_names(z)}
+def _value(a, z):
+    return a.value + z if isinstance(a, Linear) else a * jnp.exp(z)
+
+
+def with_gains(gains, anchor, z):
+    """``gains`` (a law's params) with each free entry set to anchor * exp(z), or anchor + z where the
+    anchor is :class:`Linear` (z leaves of the entry's shape, or with a leading axis)."""
+    values = {name: _value(leaf(anchor, name), leaf(z, name)) for name in free_names(z)}
     return {**gains, **values} if isinstance(gains, dict) else gains._replace(**values)
 
 
 def gains_dict(sp: Space, base, z) -> dict:
     """The params of coordinates z (free and fixed), as floats: {"beta": [...], "eps": x, "ks": [...]}
     for the built-in laws, {name: float or list} of every param for a user law."""
-    g = with_gains(base, sp.anchor, jax.tree_util.tree_map(jnp.asarray, z), sp.linear)
+    g = with_gains(base, sp.anchor, jax.tree_util.tree_map(jnp.asarray, z))
     if isinstance(g, Gains):
         return {"beta": [float(x) for x in np.asarray(g.beta)], "eps": float(np.asarray(g.eps)),
                 "ks": [float(x) for x in np.asarray(g.ks)]}
