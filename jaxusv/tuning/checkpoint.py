@@ -34,10 +34,22 @@ def fingerprint(cfg: Config) -> str:
     return json.dumps(d, sort_keys=True, default=str)
 
 
-def save_checkpoint(path, cfg: Config, z: Gains, opt_state, iteration: int, history: list, status: str) -> None:
+def law_identity(law) -> str:
+    """What identifies a user law across a resume (its name, origin and a digest of its code, params
+    and state: :func:`jaxusv.model.law.fingerprint`); "" for the built-in laws (the config names them)."""
+    from ..model.law import fingerprint as law_fingerprint
+
+    if law is None or law.builtin:
+        return ""
+    return json.dumps(law_fingerprint(law), sort_keys=True)
+
+
+def save_checkpoint(path, cfg: Config, z: Gains, opt_state, iteration: int, history: list, status: str,
+                    law=None) -> None:
     leaves = jax.tree_util.tree_leaves(opt_state)
     arrays = {"format": np.asarray(FORMAT), "iteration": np.asarray(iteration), "status": np.asarray(status),
               "history": np.asarray(json.dumps(io.jsonable(history))), "fingerprint": np.asarray(fingerprint(cfg)),
+              "law": np.asarray(law_identity(law)),
               **{f"z.{name}": np.asarray(leaf(z, name)) for name in free_names(z)},
               **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}}
     io.atomic_write(path, lambda f: np.savez(f, **arrays))
@@ -78,29 +90,36 @@ def check_run_config(out, cfg: Config) -> None:
                           f"config (or none), or start a new run")
 
 
-def check_resumable(path, cfg: Config) -> None:
-    """Refuse (before anything is written) to resume ``path`` with a config it was not made for."""
+def check_resumable(path, cfg: Config, law=None) -> None:
+    """Refuse (before anything is written) to resume ``path`` with a config or law it was not made for."""
     try:
         with np.load(path) as d:
-            data = {k: d[k] for k in ("format", "fingerprint") if k in d.files}
+            data = {k: d[k] for k in ("format", "fingerprint", "law") if k in d.files}
     except FileNotFoundError:
         return  # no checkpoint yet: the run starts from iteration 0
     except UNREADABLE as e:
         raise ConfigError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}); start a new run") from None
-    _check_header(path, data, cfg)
+    _check_header(path, data, cfg, law)
 
 
-def _check_header(path, data: dict, cfg: Config) -> None:
+def _check_header(path, data: dict, cfg: Config, law=None) -> None:
     if "format" not in data or int(data["format"]) != FORMAT:
         got = int(data["format"]) if "format" in data else 1
         raise ConfigError(f"--resume: {path} has checkpoint format {got} (this jaxusv reads format {FORMAT}: "
                           f"coordinates per gain); start a new run")
+    recorded, given = str(data.get("law", "")), law_identity(law)
+    if recorded != given:
+        name = lambda s: json.loads(s)["name"] if s else "the config's controller.law"
+        what = (f"was made with law {name(recorded)!r}" + (f", not {name(given)!r}" if given else "")
+                + ("; give it again (law=...)" if recorded and not given else "")
+                + ("; its code, params or state differ" if recorded and given and name(recorded) == name(given) else ""))
+        raise ConfigError(f"--resume: {path} {what}; resume with the same law, or start a new run", key="law")
     if "fingerprint" not in data or str(data["fingerprint"]) != fingerprint(cfg):
         raise ConfigError(f"--resume: {path} belongs to another config (only tuning.{' and tuning.'.join(RESUMABLE)} "
                           f"may change on resume)")
 
 
-def load_checkpoint(path, cfg: Config, z_template: Gains, opt_template):
+def load_checkpoint(path, cfg: Config, z_template: Gains, opt_template, law=None):
     """(z, opt_state, next iteration, history, status) from ``path``, shaped like the templates;
     refuses another config's checkpoint and older formats."""
     try:
@@ -110,7 +129,7 @@ def load_checkpoint(path, cfg: Config, z_template: Gains, opt_template):
         raise ConfigError(f"--resume: {path} not found (no checkpoint yet: start a new run)") from None
     except UNREADABLE as e:
         raise ConfigError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}); start a new run") from None
-    _check_header(path, data, cfg)
+    _check_header(path, data, cfg, law)
     names = free_names(z_template)
     leaves, tree = jax.tree_util.tree_flatten(opt_template)
     got = [data.get(f"opt_{i}") for i in range(len(leaves))]

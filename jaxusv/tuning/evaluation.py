@@ -106,7 +106,8 @@ def held_out(pb: Problem, candidates: Mapping[str, Gains], montecarlo_dir=None) 
                  "dir": str(montecarlo_dir)}
     else:
         smp = samples(pb.base, pb.seed, HELD_OUT_OFFSET + np.arange(n), tc.perturbation)
-        res = batch_metrics(pb, tuning_settings(cfg, horizon), [candidates[k] for k in names], smp)
+        res = batch_metrics(pb, tuning_settings(cfg, horizon, law=None if pb.builtin else pb.law),
+                            [candidates[k] for k in names], smp)
         where = {"engine": "in-process", "indices": [HELD_OUT_OFFSET, HELD_OUT_OFFSET + n]}
     out = {"n": n, "horizon": horizon, **where, "wall_s": 0.0, "per_trajectory": {}, "summary": {}, "paired": {}}
     for g, name in enumerate(names):

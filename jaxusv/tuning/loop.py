@@ -38,7 +38,7 @@ from . import estimators
 from .checkpoint import load_checkpoint, save_checkpoint
 from .objective import Problem, training_samples
 from .section import Tuning
-from .space import as_lists, coordinates_like, flat, gains_dict, project
+from .space import as_lists, coordinates_like, flat, gains_dict, project, unflat
 
 #: Exit status of ``jaxusv tune`` when a non-finite loss or gradient stopped the run.
 EXIT_NONFINITE = 3
@@ -125,6 +125,33 @@ def _backtrack(pb: Problem, z: Gains, updates, smp, ref: dict):
     return z, 0.0, tc.backtracks + 1
 
 
+def screen(pb: Problem) -> dict:
+    """The start of the gradient steps: the best of ``tuning.screen`` candidates (drawn like random search,
+    log-uniform within ``random_search_range`` of the initial coordinates, projected, on their own stream)
+    and the initial coordinates, on one batch of the screen's own samples (common random numbers), among
+    those that keep the region against the configured gains, finite and diverging nowhere."""
+    from .evaluation import batch_metrics
+    from .samples import SCREEN_OFFSET, samples
+
+    tc, sp = pb.tc, pb.space
+    B = tc.seeds_per_iteration
+    rng = np.random.default_rng([pb.seed, 0x5C4EE7])
+    r = np.log(tc.random_search_range)
+    draws = flat(sp.z0) + rng.uniform(-r, r, size=(tc.screen, sp.n))
+    zs = [sp.z_config, sp.z0] + [project(sp, unflat(sp.z0, d)) for d in draws]
+    smp = samples(pb.base, pb.seed, SCREEN_OFFSET + np.arange(B), tc.perturbation)
+    res = batch_metrics(pb, pb.settings, zs, smp)
+    ok = res["ok"].all(axis=1) & ~res["diverged"].any(axis=1)
+    keep = np.mean(np.where(np.isfinite(res["first_entry_time"]),
+                            np.nan_to_num(res["in_region_fraction_after_entry"]), 0.0), axis=1)
+    cost = np.where(ok & (keep >= keep[0] - tc.region_keeping), np.mean(np.where(res["ok"], res["cost"], 0.0), axis=1),
+                    np.inf)
+    cost[0] = np.inf  # the configured gains are the reference, not a start (z0 is: candidate 1)
+    best = int(np.argmin(cost)) if np.isfinite(cost).any() else 1
+    return {"z": zs[best], "candidates": len(zs) - 1, "best": best - 1, "cost": float(cost[best]),
+            "start_cost": float(cost[1]), "rollouts": len(zs) * B}
+
+
 def _done(pb: Problem, z: Gains, history: list) -> str:
     n = len(history)
     moved = float(np.max(np.abs(flat(z) - flat(pb.space.z0)))) if pb.n else 0.0
@@ -145,7 +172,7 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
     opt = optimizer(tc)
     z, state, start, history = sp.z0, opt.init(sp.z0), 0, []
     if resume:
-        z, state, start, history, _ = load_checkpoint(checkpoint_path, pb.cfg, sp.z0, state)
+        z, state, start, history, _ = load_checkpoint(checkpoint_path, pb.cfg, sp.z0, state, pb.law)
         history = [h for h in history if not h.get("failed")][:start]  # a stopped run retries its bad iteration
     accepted = [h for h in history if h.get("accepted")]
     kept = _z(accepted[-1], sp.z0) if accepted else sp.z0
@@ -159,8 +186,13 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
 
     def checkpoint(it, status):
         if checkpoint_path is not None:
-            save_checkpoint(checkpoint_path, pb.cfg, z, state, it, history, status)
+            save_checkpoint(checkpoint_path, pb.cfg, z, state, it, history, status, pb.law)
 
+    screened = None
+    if tc.screen and start == 0 and not history and tc.iterations:
+        screened = screen(pb)
+        z = kept = screened["z"]
+        state = opt.init(z)
     good = (z, state, len(history), kept)  # the last consistent (z, optimiser state, iterations done, kept)
     try:
         for it in range(start, tc.iterations):
@@ -174,6 +206,9 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
                    "keep_initial": ref["keep"], "rollouts": est["rollouts"] + tc.seeds_per_iteration,
                    "grad_norm": _norm(est["grad"]), "grad": as_lists(est["grad"]), "z": as_lists(z),
                    "gains": gains_dict(sp, pb.base.gains, z)}
+            if screened is not None and it == 0:  # the screen's rollouts count in the budget
+                rec.update(rollouts=rec["rollouts"] + screened["rollouts"],
+                           screen={k: v for k, v in screened.items() if k != "z"})
             failure = _failure(est, tc)
             if failure is not None:
                 k = next((h["iteration"] for h in reversed(history) if h.get("accepted")), None)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -95,8 +95,13 @@ class Problem:
     settings: Settings    # training settings (record=False, horizon, block ~ sqrt(N))
     weights: Weights
     seed: int
-    barrier: Optional[Barrier] = None  # the reference-speed barrier on eps (None: tuning.barrier = false)
+    barrier: Optional[Barrier] = None  # the reference-speed barrier on eps (None: tuning.barrier = false or a user law)
     notes: tuple = ()                  # one-line messages for the user (e.g. eps moved onto the barrier)
+    law: Any = None                    # the jaxusv.Law tuned (its params are Params.gains)
+
+    @property
+    def builtin(self) -> bool:
+        return self.law is None or self.law.builtin
 
     @property
     def n(self) -> int:
@@ -109,28 +114,62 @@ def sqrt_block(n_steps: int) -> int:
 
 
 def tuning_settings(cfg: Config, horizon: float, wave_hold: int = 1, record: bool = False,
-                    block: Optional[int] = None) -> Settings:
+                    block: Optional[int] = None, law=None) -> Settings:
+    """Settings of a tuning rollout of ``horizon`` s (``law``: a :class:`jaxusv.Law`, default the config's)."""
     from ..sim.scenario import settings
 
-    s = settings(cfg, record=record, wave_hold=wave_hold)
+    s = settings(cfg, record=record, wave_hold=wave_hold, law=law)
     n = int(round(horizon / cfg.simulation.dt))
     block = block if block is not None else sqrt_block(n)
     return dataclasses.replace(s, n_steps=n, block_steps=block, record_every=s.record_every if record else block)
 
 
-def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1) -> Problem:
+def resolve(cfg: Config, law=None):
+    """The law a tuning run of ``cfg`` tunes (:func:`jaxusv.laws.for_config`): ``law`` (a Python
+    :class:`jaxusv.Law`), else ``controller.law``; a bad one is one line (ConfigError)."""
+    from ..model.law import Law, LawError
+    from ..sim.scenario import resolve_law
+
+    if law is not None and not isinstance(law, Law):
+        raise ConfigError(f"tuning.run: law must be a jaxusv.Law, got {type(law).__name__}", key="law")
+    if law is not None and law.builtin:
+        raise ConfigError(f"tuning.run: the built-in law {law.name!r} takes its gains from [controller]; set "
+                          f"controller.law = {law.name!r} instead of passing it", key="law")
+    try:
+        return resolve_law(cfg, law)
+    except LawError as e:
+        raise ConfigError(f"controller.law: {e}" if law is None else str(e), key="controller.law") from None
+
+
+def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1, law=None) -> Problem:
+    """The tuning problem of ``cfg`` ([tuning] ``tc``, default the config's) for its ``controller.law``
+    or the Python :class:`jaxusv.Law` ``law``.  The built-in laws tune [controller] gains in the
+    model-derived box (R7, R12/R13, the barrier); a user law its named params (:func:`.space.law_space`)."""
+    from ..model.law import LawError
     from ..sim.scenario import params
+    from .space import law_space
+    from .work import check_work
 
     tc = tc if tc is not None else section(cfg)
+    the_law = resolve(cfg, law)
+    horizon = tc.horizon if tc.horizon is not None else cfg.simulation.t_final
+    wt = Weights(np.asarray(tc.w, np.float64), np.asarray(tc.lambda_region, np.float64),
+                 np.asarray(cfg.controller.tau_max, np.float64))
+    seed = tc.seed if tc.seed is not None else cfg.simulation.seed
+    if not the_law.builtin:
+        base = params(cfg, the_law)
+        try:
+            s = tuning_settings(cfg, horizon, wave_hold, law=the_law)
+        except LawError as e:
+            raise ConfigError(str(e), key="law") from None
+        sp = law_space(the_law.name, base.gains, tc)
+        check_work(cfg, tc, n=sp.n, law=the_law)
+        return Problem(cfg, tc, sp, base, s, wt, seed, None, (), the_law)
     if not tc.builtin_free:
         bad = next(g for g in tc.free if g not in TUNABLE)
         raise ConfigError(f"tuning.free: {bad!r} is not a tunable gain of the built-in law {cfg.controller.law!r} "
                           f"(tunable: {', '.join(TUNABLE)})", key="tuning.free")
-    horizon = tc.horizon if tc.horizon is not None else cfg.simulation.t_final
     base = params(cfg)
-    wt = Weights(np.asarray(tc.w, np.float64), np.asarray(tc.lambda_region, np.float64),
-                 np.asarray(cfg.controller.tau_max, np.float64))
-    seed = tc.seed if tc.seed is not None else cfg.simulation.seed
     s = tuning_settings(cfg, horizon, wave_hold)
     barrier = eps_barrier(s, base) if tc.barrier else None
     sp = space(cfg, tc, barrier.eps_max * tc.barrier_margin if barrier is not None else math.inf)
@@ -140,7 +179,7 @@ def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1) -> Pro
         notes = (f"tuning: initial eps = {e0:g} lies above the reference-speed barrier "
                  f"{tc.barrier_margin:g} x {barrier.eps_max:.4g}; starting on it, eps = {e0 * math.exp(sp.z0.eps):.4g} "
                  f"(docs/TUNING.md; tuning.barrier = false to switch it off)",)
-    return Problem(cfg, tc, sp, base, s, wt, seed, barrier, notes)
+    return Problem(cfg, tc, sp, base, s, wt, seed, barrier, notes, s.law)
 
 
 def training_samples(pb: Problem, iteration: int) -> Samples:

@@ -31,8 +31,24 @@ def toml_text(tables: Mapping[str, Mapping], header: str = "") -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
+BUILTIN_KEYS = ("beta", "eps", "ks")
+
+
+def _builtin(gains: Mapping) -> bool:
+    return set(gains) == set(BUILTIN_KEYS)
+
+
+def _flat(v):
+    """A param as TOML takes it: a number or a flat list (a user law's [controller.params] checks the shape)."""
+    a = np.asarray(v, np.float64)
+    return float(a) if a.ndim == 0 else a.ravel().tolist() if a.ndim == 1 else a.tolist()
+
+
 def gains_fragment(gains: Mapping, header: str = "") -> str:
-    """A [controller] TOML table with beta, eps, ks (accepted by simulate and montecarlo)."""
+    """A [controller] TOML table with beta, eps, ks (accepted by simulate and montecarlo); a user law's
+    params as a [controller.params] table."""
+    if not _builtin(gains):
+        return toml_text({"controller.params": {k: _flat(v) for k, v in gains.items()}}, header)
     return toml_text({"controller": {"beta": list(gains["beta"]), "eps": gains["eps"], "ks": list(gains["ks"])}},
                      header)
 
@@ -41,6 +57,9 @@ def tuned_config(cfg: Config, gains: Mapping) -> dict:
     """The resolved config with the tuned gains, without [tuning] (a plain run definition)."""
     d = cfg.to_dict()
     d.pop("tuning", None)
+    if not _builtin(gains):
+        d["controller"]["params"] = {k: _flat(v) for k, v in gains.items()}
+        return d
     d["controller"].update(beta=list(gains["beta"]), eps=gains["eps"], ks=list(gains["ks"]))
     return d
 

@@ -16,6 +16,7 @@ this function plus its report.  A run directory holds:
 """
 from __future__ import annotations
 
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -26,7 +27,7 @@ import numpy as np
 from .. import io
 from ..config import Config, ConfigError
 from ..model.control import Gains
-from .checkpoint import check_resumable, check_run_config
+from .checkpoint import check_resumable, check_run_config, law_identity
 from .objective import Problem
 
 
@@ -88,7 +89,7 @@ def _recorded(pb: Problem, z, index: int, horizon: float) -> dict:
     from .samples import HELD_OUT_OFFSET, samples
     from .space import with_gains
 
-    s = tuning_settings(pb.cfg, horizon, record=True)
+    s = tuning_settings(pb.cfg, horizon, record=True, law=None if pb.builtin else pb.law)
     smp = samples(pb.base, pb.seed, [HELD_OUT_OFFSET + index], pb.tc.perturbation)
     vessel = jax.tree_util.tree_map(lambda a: a[0], smp.vessels)
     gains = with_gains(pb.base.gains, pb.space.anchor, z)
@@ -100,7 +101,8 @@ def _mode(pb: Problem, history: list) -> dict:
     cfg, tc = pb.cfg, pb.tc
     return {"gradient": tc.mode, "sampling": cfg.controller.sampling, "dt": cfg.simulation.dt,
             "period": cfg.controller.period if cfg.controller.sampling == "sampled" else None,
-            "lag": list(cfg.actuator.time_constant), "law": cfg.controller.law, "waves": cfg.waves.enabled,
+            "lag": list(cfg.actuator.time_constant), "law": pb.law.name if pb.law is not None else cfg.controller.law,
+            "law_origin": pb.law.origin if pb.law is not None else "builtin", "waves": cfg.waves.enabled,
             "precision": cfg.simulation.precision, "horizon": pb.settings.t_final,
             "checkpoint_block_steps": pb.settings.block,
             "estimators": {k: sum(h["estimator"] == k for h in history)
@@ -146,23 +148,24 @@ def run(config, law=None, out=None, *, resume: bool = False, force: bool = False
     from .space import as_lists, gains_dict
     from . import work as work_mod
 
-    if law is not None:
-        raise ConfigError("tuning.run: law= is not supported by this jaxusv (name a built-in controller.law)")
     cfg = config if isinstance(config, Config) else config_mod.load_config(config)
     tc = section(cfg)  # a missing [tuning] section is its defaults, checked like a written one
     if resume and out is None:
         raise ConfigError("tuning.run: resume=True needs out, the run directory to continue")
+    if resume:
+        check_run_config(out, cfg)  # a refused resume changes nothing in the directory
+    pb = problem(cfg, tc, law=law)  # a bad law, free name or box is refused before anything is written
     if out is not None:
         out = Path(out)
         if resume:
-            check_run_config(out, cfg)  # a refused resume changes nothing in the directory
+            check_resumable(out / "checkpoint.npz", cfg, pb.law)
             io.prepare_dir(out, force=True)  # claim it: no second writer while we resume
-            check_resumable(out / "checkpoint.npz", cfg)
         else:
             io.prepare_dir(out, force)
         io.write_json(out / "config.json", cfg.raw)  # on resume: with any --set changes (e.g. more iterations)
-    pb = problem(cfg, tc)
-    work = work_mod.estimate(cfg, tc)  # refused in Tuning.check if it cannot finish or fit
+        if not pb.builtin:
+            io.write_json(out / "law.json", {**json.loads(law_identity(pb.law)), "params": pb.law.params})
+    work = work_mod.estimate(cfg, tc, pb.n, None if pb.builtin else pb.law)  # refused in problem() if too large
     if not quiet:
         for note in pb.notes + (f"tuning: {work.describe()}",):
             print(note, flush=True)
@@ -192,7 +195,9 @@ def run(config, law=None, out=None, *, resume: bool = False, force: bool = False
             cands["random_search"] = search["z"]
         if not quiet:
             print(f"held-out evaluation: {tc.eval_trajectories} trajectories x {len(cands)} gain sets", flush=True)
-        if out is not None:
+        if not pb.builtin:  # a user law's held-out samples run in process (same streams as training's)
+            evaluation = held_out(pb, cands)
+        elif out is not None:
             evaluation = held_out(pb, cands, montecarlo_dir=out / "held_out")
         else:  # the same engine and samples, in a directory that is removed afterwards
             with tempfile.TemporaryDirectory(prefix="jaxusv-held-out-") as tmp:

@@ -18,6 +18,8 @@ from ..sim.rollout import Params
 
 #: Sample-index offsets of the random-search and held-out streams (training uses [0, SEARCH_OFFSET)).
 SEARCH_OFFSET = 2**29
+#: Sample-index offset of the start screen (``tuning.screen``), inside the random-search range, disjoint from it.
+SCREEN_OFFSET = 2**29 + 2**28
 HELD_OUT_OFFSET = 2**30
 
 

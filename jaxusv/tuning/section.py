@@ -49,6 +49,7 @@ class _Keys:
     region_keeping: float = _opt(0.05, nonnegative=True)       # max drop of the in-region fraction after entry
     region_step: str = _opt("backtrack", choices=REGION_STEPS)  # backtrack: halve a step until it keeps the region
     backtracks: int = _opt(3, nonnegative=True, maximum=30)     # halvings tried before a step is dropped
+    screen: int = _opt(0, nonnegative=True, maximum=100000)     # random candidates screened for the start (0: none)
     optimizer: str = _opt("adam", choices=OPTIMIZERS)
     learning_rate: float = _opt(0.5, positive=True)            # log-gain: 0.5 is a 65 % step
     schedule: str = _opt("cosine", choices=SCHEDULES)

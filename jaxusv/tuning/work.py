@@ -20,7 +20,7 @@ its size (of the keys behind the largest term, the one furthest above its defaul
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 
@@ -55,10 +55,12 @@ def _steps(T: float, dt: float) -> int:
     return int(round(T / dt))
 
 
-def estimate(cfg: Config, tc: Tuning) -> Work:
-    """The :class:`Work` of ``jaxusv tune`` on ``cfg`` with [tuning] ``tc`` (no tracing of the rollout)."""
+def estimate(cfg: Config, tc: Tuning, n: Optional[int] = None, law=None) -> Work:
+    """The :class:`Work` of ``jaxusv tune`` on ``cfg`` with [tuning] ``tc`` (no tracing of the rollout);
+    ``n``: the coordinates (default: the built-in law's free gains), ``law``: a user law."""
     sim = cfg.simulation
-    n = sum(np.size(v) for g, v in initial_gains(cfg, tc).items() if g in tc.free)  # coordinates (Space.n)
+    if n is None:
+        n = sum(np.size(v) for g, v in initial_gains(cfg, tc).items() if g in tc.free)  # coordinates (Space.n)
     B = tc.seeds_per_iteration
     zeroth = {"fd": 2 * n + 1, "es": 2 * (tc.es_directions or n) + 1}
     rollouts = {"reverse": 1, "forward": 1, **zeroth, "auto": 1 + zeroth[tc.fallback]}[tc.mode]
@@ -66,23 +68,23 @@ def estimate(cfg: Config, tc: Tuning) -> Work:
     per_it = (rollouts + 1 + checks) * B
     N = _steps(tc.horizon if tc.horizon is not None else sim.t_final, sim.dt)
     N_eval = _steps(tc.eval_horizon if tc.eval_horizon is not None else sim.t_final, sim.dt)
-    budget = tc.iterations * per_it
+    budget = tc.iterations * per_it + ((tc.screen + 2) * B if tc.screen and tc.iterations else 0)
     training = (budget + (2 * B if tc.iterations else 0)) * N
     search = budget * N if tc.random_search else 0
     held_out = tc.eval_trajectories * (3 if tc.random_search else 2) * N_eval
     reverse = tc.mode == "reverse" or (tc.mode == "auto" and pathwise_mode(n) == "reverse")
-    memory = _reverse_bytes(cfg, N, B) if reverse and tc.iterations else 0
+    memory = _reverse_bytes(cfg, N, B, law) if reverse and tc.iterations else 0
     return Work(per_it, N, N_eval, training, search, held_out, memory)
 
 
 _carry_bytes = functools.lru_cache(maxsize=64)(carry_bytes)  # traces the carry: once per Settings
 
 
-def _reverse_bytes(cfg: Config, N: int, B: int) -> int:
+def _reverse_bytes(cfg: Config, N: int, B: int, law=None) -> int:
     """Stored carries of one reverse-mode batch; 0 where the run's precision is not available yet
     (float64 without x64: :func:`jaxusv.tuning.objective.problem` refuses it before anything runs)."""
     try:
-        s = tuning_settings(cfg, N * cfg.simulation.dt)
+        s = tuning_settings(cfg, N * cfg.simulation.dt, law=law)
     except ConfigError:
         return 0
     stored = N if checkpoint_for(s, B) == "steps" else N // s.block_steps + s.block_steps
@@ -106,10 +108,10 @@ def _culprit(cfg: Config, tc: Tuning, term: str) -> str:
     return max(ratios, key=ratios.get)
 
 
-def check_work(cfg: Config, tc: Tuning) -> Work:
+def check_work(cfg: Config, tc: Tuning, n: Optional[int] = None, law=None) -> Work:
     """Refuse, before anything compiles, a run that cannot finish (above ``tuning.max_steps``) or whose
-    reverse pass cannot fit in memory; returns the estimate."""
-    w = estimate(cfg, tc)
+    reverse pass cannot fit in memory; returns the estimate (``n``, ``law``: see :func:`estimate`)."""
+    w = estimate(cfg, tc, n, law)
     if w.total > tc.max_steps:
         term = "held_out" if w.held_out > w.training + w.search else "training"
         key = "tuning.max_steps" if w.total <= Tuning.max_steps else _culprit(cfg, tc, term)
