@@ -480,3 +480,126 @@ def test_cli_nan_stop_exit_status(tmp_path, fake, capsys):
     assert "non-finite gradient" in err and "at iteration 2" in err and "tuned_gains.toml" in err
     eps = tomllib.loads((out / "tuned_gains.toml").read_text())["controller"]["eps"]
     assert eps == pytest.approx(5.0 * np.exp(seen[1][0]), rel=1e-12)  # iteration 1's: the last accepted
+
+
+# ----------------------------------------------------------------------------- a user law's params
+
+import pid_law  # noqa: E402  (tests/pid_law.py: a PID with an integral state, as a user writes it)
+
+#: A short sampled scenario for the PID (1 s, one trajectory per batch).
+PID_RAW = {"simulation": {"t_final": 1.0, "dt": 0.005, "record_every": 10}, "trajectory": {"kind": "line"},
+           "initial": {"eta": [-1.0, 0.5, 0.0]}, "controller": {"sampling": "sampled", "period": 0.005},
+           "waves": {"enabled": True},
+           "tuning": {"free": ["kd", "kp"], "iterations": 1, "seeds_per_iteration": 1, "eval_trajectories": 0,
+                      "random_search": False}}
+
+
+def _pid_cfg(**tuning):
+    raw = {**PID_RAW, "tuning": {**PID_RAW["tuning"], **tuning}}
+    return load_config(raw)
+
+
+def test_user_law_params_are_freed_by_name():
+    pb = tu.problem(_pid_cfg(bounds={"kd": [1.0, [20.0, 20.0, 5.0]]}), law=pid_law.LAW)
+    sp = pb.space
+    assert sp.free == ("kd", "kp") and sp.labels == ("kd_u", "kd_v", "kd_r", "kp_u", "kp_v", "kp_r")
+    assert pb.barrier is None and sp.beta_bound is None and sp.linear == ()   # no model-derived bounds
+    np.testing.assert_allclose(np.exp(sp.hi["kd"]) * [8.0, 8.0, 2.0], [20.0, 20.0, 5.0], rtol=1e-12)
+    np.testing.assert_allclose(sp.hi["kp"], np.log(tu.GAIN_SPAN))  # log coordinates, a factor GAIN_SPAN
+    g = tu.gains_dict(sp, pb.base.gains, tu.unflat(sp.z0, np.full(6, np.log(2.0))))
+    np.testing.assert_allclose(g["kd"], [16.0, 16.0, 4.0]) and np.testing.assert_allclose(g["ki"], [0.1, 0.1, 0.05])
+    # a param with a zero entry tunes linearly (g = g0 + z)
+    shifted = pid_law.LAW.with_params(ki=np.array([0.0, 0.1, 0.05]))
+    sp = tu.problem(_pid_cfg(free=["ki"]), law=shifted).space
+    assert sp.linear == ("ki",)
+    g = tu.gains_dict(sp, tu.problem(_pid_cfg(free=["ki"]), law=shifted).base.gains, tu.unflat(sp.z0, np.full(3, 0.5)))
+    np.testing.assert_allclose(g["ki"], [0.5, 0.6, 0.55])
+
+
+@pytest.mark.parametrize("changes, culprit", [
+    ({"free": ["kd", "kx"]}, "tuning.free: law 'pid' has no param 'kx'; its params: kd, ki, kp"),
+    ({"bounds": {"kd": [9.0, 20.0]}}, "tuning.bounds.kd: the initial value"),
+    ({"bounds": {"kd": [[1.0, 1.0], 20.0]}}, "tuning.bounds.kd: [lo, hi] must be numbers or lists of 3"),
+])
+def test_user_law_bad_free_names_and_boxes_are_one_line(tmp_path, changes, culprit):
+    with pytest.raises(ConfigError) as e:
+        tu.run(_pid_cfg(**changes), law=pid_law.LAW, out=tmp_path / "run")
+    assert str(e.value).startswith(culprit) and "\n" not in str(e.value), str(e.value)
+    assert not (tmp_path / "run").exists()  # refused before anything is written
+
+
+def test_estimators_work_on_a_user_law():
+    """reverse and forward agree to round-off on the PID; central differences at h and h/4 agree with
+    them; auto runs forward or reverse by the number of coordinates."""
+    pb = tu.problem(_pid_cfg(free=["kd"]), law=pid_law.LAW)
+    smp = tu.training_samples(pb, 0)
+    z = pb.space.z0
+    rev, fwd = (tu.evaluate_gradient(pb, z, smp, m) for m in ("reverse", "forward"))
+    r, f = tu.flat(rev["grad"]), tu.flat(fwd["grad"])
+    scale = np.abs(r).max()
+    assert scale > 0 and rev["cost"] == pytest.approx(fwd["cost"], rel=1e-13)
+    np.testing.assert_allclose(r, f, rtol=1e-10, atol=1e-12 * scale)
+    fd = lambda h: tu.flat(tu.evaluate_gradient(dataclasses.replace(pb, tc=dataclasses.replace(pb.tc, fd_step=h)),
+                                                z, smp, "fd")["grad"])
+    q, q4 = fd(1e-4), fd(2.5e-5)
+    np.testing.assert_allclose(q4, r, rtol=1e-4, atol=1e-6 * scale)
+    np.testing.assert_allclose(q, q4, rtol=1e-3, atol=1e-6 * scale)
+    auto = tu.evaluate_gradient(pb, z, smp, "auto")
+    assert auto["estimator"] == "forward" and np.allclose(tu.flat(auto["grad"]), f, rtol=1e-12)
+
+
+def test_tune_a_user_law_through_the_library(tmp_path):
+    res = tu.run(_pid_cfg(iterations=2, eval_trajectories=2, random_search=True, mode="reverse",
+                          learning_rate=0.3), law=pid_law.LAW)
+    assert set(res.params) == {"kp", "kd", "ki"} and res.params["ki"] == [0.1, 0.1, 0.05]  # ki is not free
+    assert res.mode["law"] == "pid" and res.mode["law_origin"] == "python" and res.mode["estimators"] == {"reverse": 2}
+    rows = {r["gains"]: r for r in res.table()}
+    assert set(rows) == {"initial", "tuned", "random_search"} and rows["tuned"]["n"] == 2
+    assert np.isfinite(rows["tuned"]["cost"]) and len(rows["tuned"]["rms_tau_change"]) == 3
+    assert res.random_search["rollouts"] == sum(h["rollouts"] for h in res.history) // 1
+    assert not any(tmp_path.iterdir())  # no out: nothing written
+
+
+def test_a_user_law_resume_refuses_another_law(tmp_path, fake):
+    calls = fake(_quadratic(np.zeros(6)))
+    cfg = _pid_cfg(iterations=2, checkpoint_every=1)
+    tu.run(cfg, law=pid_law.LAW, out=tmp_path / "run")
+    assert (tmp_path / "run" / "law.json").is_file() and len(calls) == 2
+    for other, says in [(pid_law.LAW.with_params(ki=np.array([0.2, 0.2, 0.1])), "its code, params or state differ"),
+                        (None, "give it again")]:
+        with pytest.raises(ConfigError, match=says) as e:
+            tu.run(cfg.updated({"tuning.iterations": 3}), law=other, out=tmp_path / "run", resume=True)
+        assert "'pid'" in str(e.value)
+    tu.run(cfg.updated({"tuning.iterations": 3}), law=pid_law.LAW, out=tmp_path / "run", resume=True)
+    assert len(calls) == 3
+
+
+def test_cli_tunes_a_law_named_in_toml_from_outside_the_repository(tmp_path):
+    """controller.law = "mylaw:LAW", run from a directory outside the repository (the module imports from
+    there; jaxusv from PYTHONPATH)."""
+    import shutil
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    shutil.copy(os.path.join(ROOT, "tests", "pid_law.py"), tmp_path / "mylaw.py")
+    text = (TINY.replace('[controller]\n', '[controller]\nlaw = "mylaw:LAW"\n')
+            .replace('free = ["eps"]', 'free = ["kd", "kp"]\n[tuning.bounds]\nkd = [1.0, 50.0]')
+            .replace("mode = \"fd\"\n", "mode = \"fd\"\n") )
+    tuning, bounds = text.split("[tuning.bounds]")
+    bounds_line, rest = bounds.strip().split("\n", 1)
+    (tmp_path / "pid.toml").write_text(tuning + rest + "\n[tuning.bounds]\n" + bounds_line + "\n")
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    p = subprocess.run([sys.executable, "-m", "jaxusv", "tune", "pid.toml", "--out", "run", "--quiet"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["mode"]["law"] == "pid" and s["mode"]["law_origin"] == "mylaw:LAW"
+    frag = tomllib.loads((tmp_path / "run" / "tuned_gains.toml").read_text())
+    assert set(frag["controller"]["params"]) == {"kp", "kd", "ki"}
+    tuned = load_config(tmp_path / "run" / "tuned_config.toml")
+    assert tuned.controller.law == "mylaw:LAW" and tuned.controller.params["kd"] == frag["controller"]["params"]["kd"]
+    bad = subprocess.run([sys.executable, "-m", "jaxusv", "tune", "pid.toml", "--out", "bad", "--quiet",
+                          "--set", 'tuning.free=["kx"]'], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "'kx'" in bad.stderr, bad.stderr

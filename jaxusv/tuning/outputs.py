@@ -25,9 +25,19 @@ def _toml_value(v) -> str:
 
 
 def toml_text(tables: Mapping[str, Mapping], header: str = "") -> str:
+    """TOML of {table: {key: value}}; a value that is itself a table is written as [table.key]."""
     lines = [f"# {line}" for line in header.splitlines()]
-    for name, table in tables.items():
-        lines += ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items() if v is not None]
+
+    def table(name, t):
+        out = ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in t.items()
+                                   if v is not None and not isinstance(v, Mapping)]
+        for k, v in t.items():
+            if isinstance(v, Mapping):
+                out += table(f"{name}.{k}", v)
+        return out
+
+    for name, t in tables.items():
+        lines += table(name, t)
     return "\n".join(lines).lstrip("\n") + "\n"
 
 

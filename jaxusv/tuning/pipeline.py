@@ -143,7 +143,7 @@ def run(config, law=None, out=None, *, resume: bool = False, force: bool = False
     from . import plots as tp
     from .evaluation import held_out, random_search
     from .loop import TuningStopped, optimise
-    from .objective import problem
+    from .objective import problem, resolve
     from .section import section
     from .space import as_lists, gains_dict
     from . import work as work_mod
@@ -152,13 +152,13 @@ def run(config, law=None, out=None, *, resume: bool = False, force: bool = False
     tc = section(cfg)  # a missing [tuning] section is its defaults, checked like a written one
     if resume and out is None:
         raise ConfigError("tuning.run: resume=True needs out, the run directory to continue")
-    if resume:
-        check_run_config(out, cfg)  # a refused resume changes nothing in the directory
+    if resume:  # a refused resume changes nothing in the directory
+        check_run_config(out, cfg)
+        check_resumable(Path(out) / "checkpoint.npz", cfg, resolve(cfg, law))
     pb = problem(cfg, tc, law=law)  # a bad law, free name or box is refused before anything is written
     if out is not None:
         out = Path(out)
         if resume:
-            check_resumable(out / "checkpoint.npz", cfg, pb.law)
             io.prepare_dir(out, force=True)  # claim it: no second writer while we resume
         else:
             io.prepare_dir(out, force)
