@@ -450,6 +450,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     # through the Monte Carlo engine, on its own seed stream; the same numbers in process on those samples
     ho = s["held_out"]
     assert ho["engine"] == "montecarlo" and ho["seed"] == tu.heldout.HELD_OUT_SEED
+    assert ho["convergence"]["status"] == "not checked" and ho["convergence"]["integrator"] == "rk4"  # sampled: R13
     mc = montecarlo.load(out / "held_out").metrics["nttc"]
     assert mc["rms_tau"].shape == (3, 1, 1, 3, 3)  # (initial, tuned, random search) x level x perturbation x seed
     for g, name in enumerate(("initial", "tuned", "random_search")):
@@ -555,6 +556,7 @@ def test_tune_a_user_law_through_the_library(tmp_path):
     assert res.mode["law"] == "pid" and res.mode["law_origin"] == "python" and res.mode["estimators"] == {"reverse": 2}
     rows = {r["gains"]: r for r in res.table()}
     assert set(rows) == {"initial", "tuned", "random_search"} and rows["tuned"]["n"] == 2
+    assert res.convergence["status"] == "not checked" and res.held_out["engine"] == "in-process"
     assert np.isfinite(rows["tuned"]["cost"]) and len(rows["tuned"]["rms_tau_change"]) == 3
     assert res.random_search["rollouts"] == sum(h["rollouts"] for h in res.history) // 1
     assert not any(tmp_path.iterdir())  # no out: nothing written

@@ -18,6 +18,10 @@ from .samples import HELD_OUT_OFFSET, SEARCH_OFFSET, Samples, samples
 from .space import flat, gains_dict, project, stack, unflat
 
 
+#: The metrics the convergence status of an evaluation reads (:func:`jaxusv.sim.convergence.status`).
+CONVERGENCE_KEYS = ("steps_accepted", "steps_rejected", "intervals_capped", "max_nu_re")
+
+
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _grid(settings: Settings, Z, anchor, base: Params, smp: Samples, wt: Weights):
     m = grid_metrics(settings, Z, anchor, base, smp)
@@ -43,7 +47,8 @@ def batch_metrics(pb: Problem, settings: Settings, zs, smp: Samples, chunk: int 
                       "in_region_fraction": cut(m.in_region_fraction),
                       "in_region_fraction_after_entry": cut(m.in_region_fraction_after_entry),
                       "first_entry_time": cut(m.first_entry_time), "mean_potential": cut(m.mean_potential),
-                      "left_after_entry": cut(m.left_after_entry), "diverged": cut(m.diverged)})
+                      "left_after_entry": cut(m.left_after_entry), "diverged": cut(m.diverged),
+                      **{k: cut(getattr(m, k)) for k in CONVERGENCE_KEYS}})
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     out["cost"] = out["input"] + out["region"]
     return out
@@ -100,16 +105,20 @@ def held_out(pb: Problem, candidates: Mapping[str, Gains], montecarlo_dir=None) 
     horizon = tc.eval_horizon if tc.eval_horizon is not None else cfg.simulation.t_final
     names = list(candidates)
     t0 = time.perf_counter()
+    settings = tuning_settings(cfg, horizon, law=None if pb.builtin else pb.law)
     if montecarlo_dir is not None:
         res = montecarlo_metrics(pb, [candidates[k] for k in names], n, horizon, montecarlo_dir)
         where = {"engine": "montecarlo", "seed": HELD_OUT_SEED + pb.seed, "seeds": [0, n],
                  "dir": str(montecarlo_dir)}
     else:
         smp = samples(pb.base, pb.seed, HELD_OUT_OFFSET + np.arange(n), tc.perturbation)
-        res = batch_metrics(pb, tuning_settings(cfg, horizon, law=None if pb.builtin else pb.law),
-                            [candidates[k] for k in names], smp)
+        res = batch_metrics(pb, settings, [candidates[k] for k in names], smp)
         where = {"engine": "in-process", "indices": [HELD_OUT_OFFSET, HELD_OUT_OFFSET + n]}
-    out = {"n": n, "horizon": horizon, **where, "wall_s": 0.0, "per_trajectory": {}, "summary": {}, "paired": {}}
+    from ..sim.convergence import status
+
+    conv = {k: res.pop(k) for k in CONVERGENCE_KEYS if k in res}
+    out = {"n": n, "horizon": horizon, **where, "wall_s": 0.0, "per_trajectory": {}, "summary": {}, "paired": {},
+           "convergence": status(settings, conv) if len(conv) == len(CONVERGENCE_KEYS) else None}
     for g, name in enumerate(names):
         r = {k: v[g] for k, v in res.items()}
         entered = np.isfinite(r["first_entry_time"])

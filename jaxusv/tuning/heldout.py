@@ -45,7 +45,7 @@ def montecarlo_metrics(pb: Problem, zs, n: int, horizon: float, out) -> dict:
     m = {k: np.asarray(v)[:, 0, 0] for k, v in res.metrics[pb.cfg.controller.law].items()}  # (G, L, P, S)
     t = per_trajectory(SimpleNamespace(**{k: jnp.asarray(v) for k, v in m.items()}), pb.weights)
     keys = ("rms_tau", "in_region_fraction", "in_region_fraction_after_entry", "first_entry_time", "mean_potential",
-            "left_after_entry", "diverged")
+            "left_after_entry", "diverged", "steps_accepted", "steps_rejected", "intervals_capped", "max_nu_re")
     out = {"input": np.asarray(t.input), "region": np.asarray(t.region), "ok": np.asarray(t.ok),
            **{k: m[k] for k in keys}}
     out["cost"] = out["input"] + out["region"]
