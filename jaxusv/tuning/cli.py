@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from .. import commands
 from ..config import ConfigError
 from .checkpoint import recorded_config
@@ -20,18 +22,27 @@ def _args(p, common) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or report")
 
 
+def _num(x, spec: str) -> str:
+    """``x`` formatted, "nan" for a missing value (an interval of fewer than two trajectories)."""
+    return format(float("nan") if x is None else x, spec)
+
+
 def _fmt_pair(p: dict) -> str:
     lo, hi = p["pct_ci95"]
-    return f"{p['pct']:+.1f} % [{lo:+.1f}, {hi:+.1f}]"
+    return f"{_num(p['pct'], '+.1f')} % [{_num(lo, '+.1f')}, {_num(hi, '+.1f')}]"
 
 
 def format_report(summary: dict) -> str:
     g0, g1 = summary["initial_gains"], summary["tuned_gains"]
-    f = lambda g: f"beta={[round(x, 4) for x in g['beta']]} eps={g['eps']:.4g} ks={[round(x, 4) for x in g['ks']]}"
+    def f(g):
+        if set(g) == {"beta", "eps", "ks"}:
+            return f"beta={[round(x, 4) for x in g['beta']]} eps={g['eps']:.4g} ks={[round(x, 4) for x in g['ks']]}"
+        return " ".join(f"{k}={np.round(np.asarray(v, float), 4).tolist()}" for k, v in g.items())  # a user law
     t, m = summary["timing"], summary["mode"]
     used = ", ".join(f"{k} {v}" for k, v in m["estimators"].items())
     lines = [f"status: {summary['status']}",
-             f"{summary['iterations']} iterations ({used}; {m['region_refusals']} refused for region keeping), "
+             f"{summary['iterations']} iterations ({used}; {m['region_refusals']} refused for region keeping, "
+             f"{m.get('shortened_steps', 0)} steps shortened), "
              f"median {t['median_iteration_s'] or float('nan'):.2f} s/iteration (first {t['first_iteration_s'] or 0:.1f} s)",
              f"initial: {f(g0)}", f"tuned:   {f(g1)}"]
     if summary.get("barrier"):
@@ -53,16 +64,17 @@ def format_report(summary: dict) -> str:
             if name == "tuned_vs_random_search":
                 lines.append(f"  tuned vs random search: cost {_fmt_pair(p['cost'])}")
                 continue
-            k = p["in_region_fraction_after_entry"]
+            k, left = p["in_region_fraction_after_entry"], p["left_after_entry"]
             lines.append(f"  {name} vs initial: cost {_fmt_pair(p['cost'])}, input {_fmt_pair(p['input'])}, "
-                         f"in-region after entry (never entered = 0) {k['diff']:+.3f} "
-                         f"[{k['ci95'][0]:+.3f}, {k['ci95'][1]:+.3f}], "
-                         f"left after entry {p['left_after_entry']['diff']:+.2f} "
-                         f"[{p['left_after_entry']['ci95'][0]:+.2f}, {p['left_after_entry']['ci95'][1]:+.2f}]")
+                         f"in-region after entry (never entered = 0) {_num(k['diff'], '+.3f')} "
+                         f"[{_num(k['ci95'][0], '+.3f')}, {_num(k['ci95'][1], '+.3f')}], "
+                         f"left after entry {_num(left['diff'], '+.2f')} "
+                         f"[{_num(left['ci95'][0], '+.2f')}, {_num(left['ci95'][1], '+.2f')}]")
     return "\n".join(lines)
 
 
-@commands.command("tune", "tune beta, eps, K_s by gradients of the closed-loop cost ([tuning] section)", _args)
+@commands.command("tune", "tune a law's params (RC, NTTC: beta, eps, K_s) by gradients of the closed-loop cost "
+                          "([tuning] section)", _args)
 def cmd_tune(args) -> int:
     import sys
 

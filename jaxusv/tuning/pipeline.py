@@ -108,7 +108,9 @@ def _mode(pb: Problem, history: list) -> dict:
             "estimators": {k: sum(h["estimator"] == k for h in history)
                            for k in sorted({h["estimator"] for h in history})},
             "fallbacks": sum(bool(h["fallback_reason"]) and h["estimator"] in ("fd", "es") for h in history),
-            "region_refusals": sum(not h["accepted"] for h in history)}
+            "region_refusals": sum(not h["accepted"] for h in history), "region_step": tc.region_step,
+            "shortened_steps": sum(h.get("step_fraction") is not None and h["step_fraction"] < 1 for h in history),
+            "screen": tc.screen}
 
 
 def _stopped(out: Optional[Path], pb: Problem, e) -> None:
