@@ -42,7 +42,9 @@ def test_defaults_and_round_trip():
 
 @pytest.mark.parametrize("changes, culprit", [
     ({"tuning.bogus": 1}, "tuning.bogus"),
-    ({"tuning.free": ["beta", "kp"]}, "tuning.free"),
+    ({"tuning.free": ["beta", 3]}, "tuning.free"),
+    ({"tuning.bounds": {"eps": [1.0, 0.5]}}, "tuning.bounds.eps"),
+    ({"tuning.bounds": {"kd": [1.0, 2.0]}}, "tuning.bounds.kd"),            # not a free param
     ({"tuning.mode": "adjoint"}, "tuning.mode"),
     ({"tuning.w": [1.0, 1.0]}, "tuning.w"),
     ({"tuning.stability_margin": 1.0}, "tuning.stability_margin"),
@@ -60,6 +62,25 @@ def test_config_errors_name_the_key(changes, culprit):
     with pytest.raises(ConfigError) as e:
         _cfg(**changes)
     assert str(e.value).startswith(culprit), str(e.value)
+
+
+def test_a_builtin_law_tunes_only_its_tunable_gains():
+    """Names outside TUNABLE may be a user law's (given to jaxusv.tuning.run): refused once the law is known."""
+    cfg = _cfg(**{"tuning.free": ["beta", "kp"]})
+    with pytest.raises(ConfigError) as e:
+        tu.problem(cfg)
+    assert str(e.value).startswith("tuning.free: ") and "'kp'" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_bounds_narrow_the_box_of_a_builtin_gain():
+    cfg = _cfg(**{"tuning.barrier": False, "tuning.bounds": {"eps": [1.0, 10.0], "beta": [[5, 5, 500], [20, 20, 1050]]}})
+    sp = tu.problem(cfg).space
+    np.testing.assert_allclose([sp.lo.eps, sp.hi.eps], [np.log(1.0 / 5.0), np.log(2.0)], rtol=1e-12)
+    np.testing.assert_allclose(np.exp(sp.lo.beta) * [10.0, 10.0, 1000.0], [5.0, 5.0, 500.0], rtol=1e-12)
+    np.testing.assert_allclose(sp.hi.beta[:2], np.log(2.0), rtol=1e-12)
+    assert sp.hi.beta[2] <= np.log(1.05) + 1e-12  # the tighter of the bound and the R13 box
+    with pytest.raises(ConfigError, match=r"^tuning.bounds.eps: the initial value \[?5"):
+        tu.problem(_cfg(**{"tuning.barrier": False, "tuning.bounds": {"eps": [6.0, 10.0]}}))
 
 
 def test_lag_allows_continuous_mode():
@@ -82,14 +103,16 @@ def test_a_run_that_cannot_finish_is_refused_with_its_estimate(changes, culprit)
     msg = str(e.value)
     assert e.value.key == culprit and msg.startswith(culprit + ":") and "\n" not in msg, msg
     assert "trajectory-steps" in msg and "tuning.max_steps = 1e+11" in msg
-    raised = _cfg(**{"tuning.iterations": 30, **changes, "tuning.max_steps": 1e30})  # the bound is the user's
+    longest = max([changes.get("tuning.horizon", 0.0), changes.get("tuning.eval_horizon", 0.0), 200.0])
+    raised = _cfg(**{"tuning.iterations": 30, **changes, "tuning.max_steps": 1e30,  # the bound is the user's
+                     "simulation.t_final": longest})  # a horizon longer than the scenario is refused
     assert tu.work.estimate(raised, raised.extra["tuning"]).total > 1e11
 
 
 def test_a_reverse_pass_that_cannot_fit_is_refused(monkeypatch):
     cfg = _cfg(**{"tuning.mode": "reverse", "tuning.horizon": 10.0})
     w = tu.work.estimate(cfg, cfg.extra["tuning"])
-    assert w.reverse_bytes > 0 and w.per_iteration == 2 * 8
+    assert w.reverse_bytes > 0 and w.per_iteration == (1 + 1 + 1 + tu.Tuning.backtracks) * 8
     monkeypatch.setattr(tu.work, "physical_memory", lambda: w.reverse_bytes)  # half of it is the limit
     with pytest.raises(ConfigError, match="reverse pass of 8 trajectories x 2,000 steps") as e:
         _cfg(**{"tuning.mode": "reverse", "tuning.horizon": 10.0})
@@ -280,15 +303,19 @@ def test_kept_gains_never_diverged(tmp_path, fake):
     np.testing.assert_array_equal(tu.flat(e.value.z), calls[0])
 
 
-def test_region_keeping_refuses_iterates_that_give_up_the_region(fake):
+def _region_problem(fake, step):
     """The cost pulls eps down without bound; below z_eps = -1 the ship would leave its region
-    (keep 0.5 against the initial gains' 1.0).  Such iterates are refused; the kept gains keep the region."""
+    (keep 0.5 against the initial gains' 1.0)."""
     keep = lambda z: 1.0 if float(z.eps) > -1.0 else 0.5
     fake(lambda z: _estimate(z, float(np.exp(z.eps)), np.array([float(np.exp(z.eps))]), keep=keep(z)),
-         check=lambda z: {"cost": 0.0, "input": 0.0, "region": 0.0, "n_diverged": 0,
-                          "keep": keep(z)})
-    pb = _small(**{"tuning.iterations": 20, "tuning.free": ["eps"], "tuning.barrier": False,
-                   "tuning.learning_rate": 0.3})
+         check=lambda z: {"cost": 0.0, "input": 0.0, "region": 0.0, "n_diverged": 0, "keep": keep(z)})
+    return _small(**{"tuning.iterations": 20, "tuning.free": ["eps"], "tuning.barrier": False,
+                     "tuning.learning_rate": 0.3, "tuning.region_step": step})
+
+
+def test_region_keeping_refuses_iterates_that_give_up_the_region(fake):
+    """region_step = "refuse": iterates that give up the region are refused; the kept gains keep it."""
+    pb = _region_problem(fake, "refuse")
     res = tu.optimise(pb)
     refused = [h for h in res.history if not h["accepted"]]
     assert refused and all(h["keep"] < h["keep_initial"] - pb.tc.region_keeping for h in refused)
@@ -296,6 +323,22 @@ def test_region_keeping_refuses_iterates_that_give_up_the_region(fake):
     assert -1.0 < float(res.z.eps) < -0.5  # pressed against the region limit, not beyond it
     off = tu.optimise(tu.problem(pb.cfg.updated({"tuning.region_keeping": 1.0})))
     assert float(off.z.eps) < -1.0  # the constraint is what held it
+
+
+def test_backtracking_shortens_steps_until_the_region_is_kept(fake):
+    """region_step = "backtrack" (the default): a step that would give up the region is halved until it keeps
+    it, on the batch its gradient came from; no iterate is refused."""
+    pb = _region_problem(fake, "backtrack")
+    assert tu.Tuning().region_step == "backtrack"
+    res = tu.optimise(pb)
+    assert all(h["accepted"] for h in res.history)
+    assert all(float(h["z"]["eps"]) > -1.0 for h in res.history) and float(res.z.eps) > -1.0
+    fractions = [h["step_fraction"] for h in res.history]
+    assert 1.0 in fractions and any(0.0 < f < 1.0 for f in fractions) and min(fractions) >= 0.0
+    # each step length checked costs one forward batch (B = 1), counted in the budget random search gets
+    assert all(h["rollouts"] >= 1 + 1 + 1 for h in res.history)
+    # pressed against the region limit: within the shortest step tried (lr x 2^-backtracks) of it
+    assert -1.0 < float(res.z.eps) < -1.0 + pb.tc.learning_rate * 0.5 ** pb.tc.backtracks
 
 
 # ----------------------------------------------------------------------------- meaning of the cost
@@ -385,11 +428,17 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
         assert (out / f).is_file(), f
     s = json.loads((out / "summary.json").read_text())
     history = json.loads((out / "history.json").read_text())
-    # fd: 3 rollouts per sample, plus the initial gains on the same batch (region-keeping reference)
-    assert [h["rollouts"] for h in history] == [2 * 3 + 2] * 2 and [h["estimator"] for h in history] == ["fd"] * 2
-    assert s["iterations"] == 2 and s["rollouts"] == 16 and s["random_search"]["candidates"] == 16 // 2
-    w = tu.work.estimate(load_config(path), load_config(path).extra["tuning"])  # the size estimate counts the same
-    assert w.per_iteration * 2 == s["rollouts"] and w.training_steps == 200 and w.held_out == 3 * 3 * 200
+    # fd: 3 rollouts per sample, plus the initial gains on the same batch (region-keeping reference), plus
+    # one batch per step length the backtracking step checked (f = 1, 1/2, ...; 0: all backtracks + 1 failed)
+    assert [h["rollouts"] for h in history] == [2 * 3 + 2 + 2 * h["step_checks"] for h in history]
+    assert all(h["step_checks"] >= 1 and (h["step_fraction"] == 0.5 ** (h["step_checks"] - 1) or
+                                         h["step_fraction"] == 0.0) for h in history)
+    assert [h["estimator"] for h in history] == ["fd"] * 2
+    budget = sum(h["rollouts"] for h in history)
+    assert s["iterations"] == 2 and s["rollouts"] == budget and s["random_search"]["candidates"] == budget // 2
+    w = tu.work.estimate(load_config(path), load_config(path).extra["tuning"])  # the size estimate bounds it
+    assert w.per_iteration == 2 * 3 + 2 + 2 * (tu.Tuning.backtracks + 1) and 2 * w.per_iteration >= budget
+    assert w.training_steps == 200 and w.held_out == 3 * 3 * 200
     assert s["work_estimate"]["per_iteration"] == w.per_iteration and s["work_estimate"]["total"] == w.total
     # the paired difference and its Student-t interval, recomputed from the per-trajectory costs
     paired = s["held_out"]["paired"]["tuned"]["cost"]
@@ -401,6 +450,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     # through the Monte Carlo engine, on its own seed stream; the same numbers in process on those samples
     ho = s["held_out"]
     assert ho["engine"] == "montecarlo" and ho["seed"] == tu.heldout.HELD_OUT_SEED
+    assert ho["convergence"]["status"] == "not checked" and ho["convergence"]["integrator"] == "rk4"  # sampled: R13
     mc = montecarlo.load(out / "held_out").metrics["nttc"]
     assert mc["rms_tau"].shape == (3, 1, 1, 3, 3)  # (initial, tuned, random search) x level x perturbation x seed
     for g, name in enumerate(("initial", "tuned", "random_search")):
@@ -431,3 +481,127 @@ def test_cli_nan_stop_exit_status(tmp_path, fake, capsys):
     assert "non-finite gradient" in err and "at iteration 2" in err and "tuned_gains.toml" in err
     eps = tomllib.loads((out / "tuned_gains.toml").read_text())["controller"]["eps"]
     assert eps == pytest.approx(5.0 * np.exp(seen[1][0]), rel=1e-12)  # iteration 1's: the last accepted
+
+
+# ----------------------------------------------------------------------------- a user law's params
+
+import pid_law  # noqa: E402  (tests/pid_law.py: a PID with an integral state, as a user writes it)
+
+#: A short sampled scenario for the PID (1 s, one trajectory per batch).
+PID_RAW = {"simulation": {"t_final": 1.0, "dt": 0.005, "record_every": 10}, "trajectory": {"kind": "line"},
+           "initial": {"eta": [-1.0, 0.5, 0.0]}, "controller": {"sampling": "sampled", "period": 0.005},
+           "waves": {"enabled": True},
+           "tuning": {"free": ["kd", "kp"], "iterations": 1, "seeds_per_iteration": 1, "eval_trajectories": 0,
+                      "random_search": False}}
+
+
+def _pid_cfg(**tuning):
+    raw = {**PID_RAW, "tuning": {**PID_RAW["tuning"], **tuning}}
+    return load_config(raw)
+
+
+def test_user_law_params_are_freed_by_name():
+    pb = tu.problem(_pid_cfg(bounds={"kd": [1.0, [20.0, 20.0, 5.0]]}), law=pid_law.LAW)
+    sp = pb.space
+    assert sp.free == ("kd", "kp") and sp.labels == ("kd_u", "kd_v", "kd_r", "kp_u", "kp_v", "kp_r")
+    assert pb.barrier is None and sp.beta_bound is None and sp.linear == ()   # no model-derived bounds
+    np.testing.assert_allclose(np.exp(sp.hi["kd"]) * [8.0, 8.0, 2.0], [20.0, 20.0, 5.0], rtol=1e-12)
+    np.testing.assert_allclose(sp.hi["kp"], np.log(tu.GAIN_SPAN))  # log coordinates, a factor GAIN_SPAN
+    g = tu.gains_dict(sp, pb.base.gains, tu.unflat(sp.z0, np.full(6, np.log(2.0))))
+    np.testing.assert_allclose(g["kd"], [16.0, 16.0, 4.0]) and np.testing.assert_allclose(g["ki"], [0.1, 0.1, 0.05])
+    # a param with a zero entry tunes linearly (g = g0 + z)
+    shifted = pid_law.LAW.with_params(ki=np.array([0.0, 0.1, 0.05]))
+    sp = tu.problem(_pid_cfg(free=["ki"]), law=shifted).space
+    assert sp.linear == ("ki",)
+    g = tu.gains_dict(sp, tu.problem(_pid_cfg(free=["ki"]), law=shifted).base.gains, tu.unflat(sp.z0, np.full(3, 0.5)))
+    np.testing.assert_allclose(g["ki"], [0.5, 0.6, 0.55])
+
+
+@pytest.mark.parametrize("changes, culprit", [
+    ({"free": ["kd", "kx"]}, "tuning.free: law 'pid' has no param 'kx'; its params: kd, ki, kp"),
+    ({"bounds": {"kd": [9.0, 20.0]}}, "tuning.bounds.kd: the initial value"),
+    ({"bounds": {"kd": [[1.0, 1.0], 20.0]}}, "tuning.bounds.kd: [lo, hi] must be numbers or lists of 3"),
+])
+def test_user_law_bad_free_names_and_boxes_are_one_line(tmp_path, changes, culprit):
+    with pytest.raises(ConfigError) as e:
+        tu.run(_pid_cfg(**changes), law=pid_law.LAW, out=tmp_path / "run")
+    assert str(e.value).startswith(culprit) and "\n" not in str(e.value), str(e.value)
+    assert not (tmp_path / "run").exists()  # refused before anything is written
+
+
+def test_estimators_work_on_a_user_law():
+    """reverse and forward agree to round-off on the PID; central differences at h and h/4 agree with
+    them; auto runs forward or reverse by the number of coordinates."""
+    pb = tu.problem(_pid_cfg(free=["kd"]), law=pid_law.LAW)
+    smp = tu.training_samples(pb, 0)
+    z = pb.space.z0
+    rev, fwd = (tu.evaluate_gradient(pb, z, smp, m) for m in ("reverse", "forward"))
+    r, f = tu.flat(rev["grad"]), tu.flat(fwd["grad"])
+    scale = np.abs(r).max()
+    assert scale > 0 and rev["cost"] == pytest.approx(fwd["cost"], rel=1e-13)
+    np.testing.assert_allclose(r, f, rtol=1e-10, atol=1e-12 * scale)
+    fd = lambda h: tu.flat(tu.evaluate_gradient(dataclasses.replace(pb, tc=dataclasses.replace(pb.tc, fd_step=h)),
+                                                z, smp, "fd")["grad"])
+    q, q4 = fd(1e-4), fd(2.5e-5)
+    np.testing.assert_allclose(q4, r, rtol=1e-4, atol=1e-6 * scale)
+    np.testing.assert_allclose(q, q4, rtol=1e-3, atol=1e-6 * scale)
+    auto = tu.evaluate_gradient(pb, z, smp, "auto")
+    assert auto["estimator"] == "forward" and np.allclose(tu.flat(auto["grad"]), f, rtol=1e-12)
+
+
+def test_tune_a_user_law_through_the_library(tmp_path):
+    res = tu.run(_pid_cfg(iterations=2, eval_trajectories=2, random_search=True, mode="reverse",
+                          learning_rate=0.3), law=pid_law.LAW)
+    assert set(res.params) == {"kp", "kd", "ki"} and res.params["ki"] == [0.1, 0.1, 0.05]  # ki is not free
+    assert res.mode["law"] == "pid" and res.mode["law_origin"] == "python" and res.mode["estimators"] == {"reverse": 2}
+    rows = {r["gains"]: r for r in res.table()}
+    assert set(rows) == {"initial", "tuned", "random_search"} and rows["tuned"]["n"] == 2
+    assert res.convergence["status"] == "not checked" and res.held_out["engine"] == "in-process"
+    assert np.isfinite(rows["tuned"]["cost"]) and len(rows["tuned"]["rms_tau_change"]) == 3
+    assert res.random_search["rollouts"] == sum(h["rollouts"] for h in res.history) // 1
+    assert not any(tmp_path.iterdir())  # no out: nothing written
+
+
+def test_a_user_law_resume_refuses_another_law(tmp_path, fake):
+    calls = fake(_quadratic(np.zeros(6)))
+    cfg = _pid_cfg(iterations=2, checkpoint_every=1)
+    tu.run(cfg, law=pid_law.LAW, out=tmp_path / "run")
+    assert (tmp_path / "run" / "law.json").is_file() and len(calls) == 2
+    for other, says in [(pid_law.LAW.with_params(ki=np.array([0.2, 0.2, 0.1])), "its code, params or state differ"),
+                        (None, "give it again")]:
+        with pytest.raises(ConfigError, match=says) as e:
+            tu.run(cfg.updated({"tuning.iterations": 3}), law=other, out=tmp_path / "run", resume=True)
+        assert "'pid'" in str(e.value)
+    tu.run(cfg.updated({"tuning.iterations": 3}), law=pid_law.LAW, out=tmp_path / "run", resume=True)
+    assert len(calls) == 3
+
+
+def test_cli_tunes_a_law_named_in_toml_from_outside_the_repository(tmp_path):
+    """controller.law = "mylaw:LAW", run from a directory outside the repository (the module imports from
+    there; jaxusv from PYTHONPATH)."""
+    import shutil
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    shutil.copy(os.path.join(ROOT, "tests", "pid_law.py"), tmp_path / "mylaw.py")
+    text = (TINY.replace('[controller]\n', '[controller]\nlaw = "mylaw:LAW"\n')
+            .replace('free = ["eps"]', 'free = ["kd", "kp"]\n[tuning.bounds]\nkd = [1.0, 50.0]')
+            .replace("mode = \"fd\"\n", "mode = \"fd\"\n") )
+    tuning, bounds = text.split("[tuning.bounds]")
+    bounds_line, rest = bounds.strip().split("\n", 1)
+    (tmp_path / "pid.toml").write_text(tuning + rest + "\n[tuning.bounds]\n" + bounds_line + "\n")
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    p = subprocess.run([sys.executable, "-m", "jaxusv", "tune", "pid.toml", "--out", "run", "--quiet"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["mode"]["law"] == "pid" and s["mode"]["law_origin"] == "mylaw:LAW"
+    frag = tomllib.loads((tmp_path / "run" / "tuned_gains.toml").read_text())
+    assert set(frag["controller"]["params"]) == {"kp", "kd", "ki"}
+    tuned = load_config(tmp_path / "run" / "tuned_config.toml")
+    assert tuned.controller.law == "mylaw:LAW" and tuned.controller.params["kd"] == frag["controller"]["params"]["kd"]
+    bad = subprocess.run([sys.executable, "-m", "jaxusv", "tune", "pid.toml", "--out", "bad", "--quiet",
+                          "--set", 'tuning.free=["kx"]'], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "'kx'" in bad.stderr, bad.stderr

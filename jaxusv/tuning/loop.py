@@ -8,10 +8,18 @@ region-keeping reference).  Then, in this order:
 - a non-finite cost, a non-finite or overflowing gradient (after any fallback), or a
   diverged trajectory stops the run (:class:`TuningStopped`, exit status 3);
 - region keeping: if the batch's in-region fraction after entry at z_it is more than
-  ``region_keeping`` below the configured initial gains', z_it is refused, the next
-  iterate is half-way back to the last accepted gains (no gradient step) and the
-  optimiser's steps are halved (a trust factor, doubled back by each acceptance);
-- otherwise z_it is *accepted* and the projected optimiser step is taken.
+  ``region_keeping`` below the configured initial gains', z_it is refused and the next
+  iterate is half-way back to the last accepted gains (no gradient step);
+- otherwise z_it is *accepted* and the projected optimiser step u is taken:
+
+  - ``region_step = "backtrack"`` (default): the step is checked on the same batch (common
+    random numbers, forward rollouts only) and halved, up to ``backtracks`` times, until the
+    new gains keep the region, are finite and diverge nowhere; a step that fails every
+    length is dropped (the gains stay where they are, the optimiser state has moved on).
+    The next iterate is then feasible on the batch its gradient came from, and refusals
+    are rare (a new batch that disagrees);
+  - ``region_step = "refuse"``: the step is taken unchecked; a refusal at the next
+    iteration halves the optimiser's steps (a trust factor, doubled back by each acceptance).
 
 The gains kept (``tuned_gains.toml``) are the last accepted ones: evaluated, finite, no
 diverged trajectory, region kept.  After the last step the final gains get the same check
@@ -30,7 +38,7 @@ from . import estimators
 from .checkpoint import load_checkpoint, save_checkpoint
 from .objective import Problem, training_samples
 from .section import Tuning
-from .space import as_lists, coordinates, flat, gains_dict, project
+from .space import as_lists, coordinates_like, flat, gains_dict, project, unflat
 
 #: Exit status of ``jaxusv tune`` when a non-finite loss or gradient stopped the run.
 EXIT_NONFINITE = 3
@@ -67,8 +75,8 @@ class TuneResult(NamedTuple):
     final_check: Optional[dict] = None  # the final gains on one more batch (None: no iterations)
 
 
-def _z(record) -> Gains:
-    return coordinates(**{k: np.asarray(v, np.float64) for k, v in record["z"].items()})
+def _z(record, like) -> Gains:
+    return coordinates_like(like, {k: np.asarray(v, np.float64) for k, v in record["z"].items()})
 
 
 def _norm(g: Gains) -> float:
@@ -95,6 +103,55 @@ def _region_ok(est: dict, ref: dict, tc: Tuning) -> bool:
     return est["keep"] >= ref["keep"] - tc.region_keeping
 
 
+def _feasible(s: dict, ref: dict, tc: Tuning) -> bool:
+    """Gains whose forward check ``s`` is finite, diverges nowhere and keeps the region against ``ref``."""
+    return bool(np.isfinite(s["cost"]) and s["n_diverged"] == 0 and _region_ok(s, ref, tc))
+
+
+def _backtrack(pb: Problem, z: Gains, updates, smp, ref: dict):
+    """(next z, the step fraction taken (0: dropped), step lengths checked): the projected step z + f u
+    for f = 1, 1/2, ..., 2^-backtracks, the longest one feasible on the batch ``smp`` (one forward
+    batch per length checked)."""
+    import optax
+
+    tc = pb.tc
+    for k in range(tc.backtracks + 1):
+        f = 0.5 ** k
+        cand = project(pb.space, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: f * u, updates)))
+        if np.array_equal(flat(cand), flat(z)):
+            return z, f, k  # the box leaves no step: nothing to check
+        if _feasible(estimators.check(pb, [cand], smp)[0], ref, tc):
+            return cand, f, k + 1
+    return z, 0.0, tc.backtracks + 1
+
+
+def screen(pb: Problem) -> dict:
+    """The start of the gradient steps: the best of ``tuning.screen`` candidates (drawn like random search,
+    log-uniform within ``random_search_range`` of the initial coordinates, projected, on their own stream)
+    and the initial coordinates, on one batch of the screen's own samples (common random numbers), among
+    those that keep the region against the configured gains, finite and diverging nowhere."""
+    from .evaluation import batch_metrics
+    from .samples import SCREEN_OFFSET, samples
+
+    tc, sp = pb.tc, pb.space
+    B = tc.seeds_per_iteration
+    rng = np.random.default_rng([pb.seed, 0x5C4EE7])
+    r = np.log(tc.random_search_range)
+    draws = flat(sp.z0) + rng.uniform(-r, r, size=(tc.screen, sp.n))
+    zs = [sp.z_config, sp.z0] + [project(sp, unflat(sp.z0, d)) for d in draws]
+    smp = samples(pb.base, pb.seed, SCREEN_OFFSET + np.arange(B), tc.perturbation)
+    res = batch_metrics(pb, pb.settings, zs, smp)
+    ok = res["ok"].all(axis=1) & ~res["diverged"].any(axis=1)
+    keep = np.mean(np.where(np.isfinite(res["first_entry_time"]),
+                            np.nan_to_num(res["in_region_fraction_after_entry"]), 0.0), axis=1)
+    cost = np.where(ok & (keep >= keep[0] - tc.region_keeping), np.mean(np.where(res["ok"], res["cost"], 0.0), axis=1),
+                    np.inf)
+    cost[0] = np.inf  # the configured gains are the reference, not a start (z0 is: candidate 1)
+    best = int(np.argmin(cost)) if np.isfinite(cost).any() else 1
+    return {"z": zs[best], "candidates": len(zs) - 1, "best": best - 1, "cost": float(cost[best]),
+            "start_cost": float(cost[1]), "rollouts": len(zs) * B}
+
+
 def _done(pb: Problem, z: Gains, history: list) -> str:
     n = len(history)
     moved = float(np.max(np.abs(flat(z) - flat(pb.space.z0)))) if pb.n else 0.0
@@ -115,10 +172,10 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
     opt = optimizer(tc)
     z, state, start, history = sp.z0, opt.init(sp.z0), 0, []
     if resume:
-        z, state, start, history, _ = load_checkpoint(checkpoint_path, pb.cfg, sp.z0, state)
+        z, state, start, history, _ = load_checkpoint(checkpoint_path, pb.cfg, sp.z0, state, pb.law)
         history = [h for h in history if not h.get("failed")][:start]  # a stopped run retries its bad iteration
     accepted = [h for h in history if h.get("accepted")]
-    kept = _z(accepted[-1]) if accepted else sp.z0
+    kept = _z(accepted[-1], sp.z0) if accepted else sp.z0
     trust = history[-1].get("trust", 1.0) if history else 1.0  # step scale: halved by a region refusal, doubled back
     bar = None
     if progress:
@@ -129,8 +186,13 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
 
     def checkpoint(it, status):
         if checkpoint_path is not None:
-            save_checkpoint(checkpoint_path, pb.cfg, z, state, it, history, status)
+            save_checkpoint(checkpoint_path, pb.cfg, z, state, it, history, status, pb.law)
 
+    screened = None
+    if tc.screen and start == 0 and not history and tc.iterations:
+        screened = screen(pb)
+        z = kept = screened["z"]
+        state = opt.init(z)
     good = (z, state, len(history), kept)  # the last consistent (z, optimiser state, iterations done, kept)
     try:
         for it in range(start, tc.iterations):
@@ -144,6 +206,9 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
                    "keep_initial": ref["keep"], "rollouts": est["rollouts"] + tc.seeds_per_iteration,
                    "grad_norm": _norm(est["grad"]), "grad": as_lists(est["grad"]), "z": as_lists(z),
                    "gains": gains_dict(sp, pb.base.gains, z)}
+            if screened is not None and it == 0:  # the screen's rollouts count in the budget
+                rec.update(rollouts=rec["rollouts"] + screened["rollouts"],
+                           screen={k: v for k, v in screened.items() if k != "z"})
             failure = _failure(est, tc)
             if failure is not None:
                 k = next((h["iteration"] for h in reversed(history) if h.get("accepted")), None)
@@ -156,9 +221,13 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
             if _region_ok(est, ref, tc):
                 kept = z
                 rec["accepted"] = True
-                trust = min(1.0, 2.0 * trust)
                 updates, state = opt.update(est["grad"], state, z)
-                z = project(sp, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: trust * u, updates)))
+                if tc.region_step == "backtrack":
+                    z, rec["step_fraction"], rec["step_checks"] = _backtrack(pb, z, updates, smp, ref)
+                    rec["rollouts"] += rec["step_checks"] * tc.seeds_per_iteration
+                else:
+                    trust = min(1.0, 2.0 * trust)
+                    z = project(sp, optax.apply_updates(z, jax.tree_util.tree_map(lambda u: trust * u, updates)))
             else:  # region given up: half-way back to the last accepted gains, shorter steps from there
                 rec["accepted"] = False
                 trust = 0.5 * trust
@@ -178,9 +247,7 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
         if history:
             smp = training_samples(pb, it)
             final, ref = estimators.check(pb, [z, sp.z_config], smp)
-            final = {**final, "keep_initial": ref["keep"], "batch": it,
-                     "accepted": bool(np.isfinite(final["cost"]) and final["n_diverged"] == 0
-                                      and _region_ok(final, ref, tc))}
+            final = {**final, "keep_initial": ref["keep"], "batch": it, "accepted": _feasible(final, ref, tc)}
             if final["accepted"]:
                 kept = z
         status = _done(pb, kept, history)
