@@ -100,6 +100,7 @@ nav:
       - Paper reproduction: examples/01_paper_reproduction.md
       - Monte Carlo: examples/02_monte_carlo.md
       - Gain tuning: examples/03_gain_tuning.md
+      - Your own controller: examples/04_your_controller.md
   - Development:
       - Architecture: development/architecture.md
       - Performance: development/performance.md

@@ -111,7 +111,8 @@ def config_entries() -> list[Entry]:
             meta = f.metadata
             kind = _type(hints[f.name], meta)
             allowed = _allowed(meta) or {"bool": "true, false", "float": "finite"}.get(kind.split(" ")[0], "")
-            out.append(Entry(name, key_name(f), kind, toml(_default(f)), allowed, meta.get("help", "")))
+            default = meta["table_default"] if "table_default" in meta else toml(_default(f))  # a sub-table parsed into another type
+            out.append(Entry(name, key_name(f), kind, default, allowed, meta.get("help", "")))
     return out
 
 
