@@ -1,4 +1,4 @@
-"""Gradient correctness of the tuning cost (docs: README "Gain tuning").
+"""Gradient correctness of the tuning cost (docs/usage/tuning.md).
 
 Set-up: the Table 2 scenario (waves on, perturbed vessels) sampled at 200 Hz, 2 s,
 two trajectories, the ship starting inside the region so that the sampled loop is
@@ -145,7 +145,7 @@ def test_checkpoint_choice_and_bad_mode():
         ro.rollout(s, pb.base, None, checkpoint="everything")
 
 
-# ----------------------------------------------------------------------------- issue 12: barrier, auto, a step
+# ----------------------------------------------------------------------------- barrier, auto, a step
 
 TABLE2 = {"controller.sampling": "sampled", "controller.period": 0.005, "tuning.seeds_per_iteration": 2}
 

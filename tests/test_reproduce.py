@@ -66,7 +66,7 @@ def test_quick_table2(quick_dir):
             assert d["n_seeds"] == (q.converged_seeds if mode == "converged" else q.mc_seeds) and d["n_diverged"] == 0
             assert np.all(np.isfinite(d["single_seed"])) and np.all(np.isfinite(d["mc_rms_tau"]["mean"]))
             # Monte Carlo trajectory 0 has the single run's sea; vmapped arithmetic differs in the last
-            # bits, which the saturated law amplifies (docs/ARCHITECTURE.md), so only close, not equal.
+            # bits, which the saturated law amplifies (docs/development/architecture.md), so only close, not equal.
             np.testing.assert_allclose(d["mc_seed0_rms_tau"], d["single_seed"], rtol=0.05)
             assert d["mc_rms_tau"]["n"] == [d["n_seeds"] - d["n_diverged"]] * 3  # the CI is over the kept seeds
             if mode in reproduce.STUDY_MODES:

@@ -88,7 +88,7 @@ def test_lag_allows_continuous_mode():
     assert tu.problem(cfg).settings.lag
 
 
-# ----------------------------------------------------------------------------- size of a run (issue 14 item 6)
+# ----------------------------------------------------------------------------- size of a run
 
 @pytest.mark.parametrize("changes, culprit", [
     ({"tuning.horizon": 1e9}, "tuning.horizon"),                  # ran for ever with no progress
@@ -360,7 +360,7 @@ def test_cost_and_gradient_converge_when_dt_halves():
     np.testing.assert_allclose(b["grad"], a["grad"], rtol=0.01, atol=0.01 * np.abs(a["grad"]).max())
 
 
-# ----------------------------------------------------------------------------- gradients inside the barrier (issue 12)
+# ----------------------------------------------------------------------------- gradients inside the barrier
 
 #: The Table 2 scenario as tuned (sweeps/tune_nttc_waves.toml: waves, sampled at 200 Hz, the paper's initial
 #: state, eps started on the barrier) over the sweep's 60 s training horizon, one trajectory; K_s above its

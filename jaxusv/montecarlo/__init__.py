@@ -19,7 +19,7 @@ compiled kernel):
 Every trajectory's inputs are a function of its global index only, and every
 trajectory runs in a block of exactly ``lane`` vmapped trajectories through one
 compiled executable, so results are bitwise identical whatever the chunk size,
-the number of devices or processes (see docs/ARCHITECTURE.md, "lane width").
+the number of devices or processes (see docs/development/architecture.md, "lane width").
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The size of a tuning run, estimated before anything compiles (issue 14 item 6).
+"""The size of a tuning run, estimated before anything compiles.
 
 Work is counted in trajectory-steps (one rollout of one trajectory over one step of dt), with the
 rollouts as ``history.json`` counts them (a pathwise rollout carries its derivative), an upper bound:
