@@ -368,7 +368,7 @@ def test_integer_bounds_are_the_limits_themselves():
     from jaxusv.validate import INT32_MAX
 
     cfg = load_config(None, {"simulation.max_substeps": INT32_MAX, "simulation.seed": 2**63 - 1})
-    assert settings(cfg, record=False).max_substeps == INT32_MAX
+    assert settings(cfg, record=False).integrator.max_substeps == INT32_MAX
     with pytest.raises(ConfigError, match=r"^simulation\.t_final: the step counter t_final / dt = 2,147,483,648 is "
                                           r"more than an int32 holds"):
         load_config(None, {"simulation.t_final": 2**31 * 0.005, "simulation.record_every": 2**31 // 4096})
