@@ -112,7 +112,7 @@ class Controller:
     sampling: str = _opt("continuous", choices=("continuous", "sampled"), help="\"continuous\": law evaluated at every stage; \"sampled\": every period, held (max beta_i/m_ii * period < 2)")  # R13
     period: float = _opt(0.005, positive=True, help="sample period of the sampled law, s; a whole number of dt")
     # [controller.params]: a user law's params by name (checked against the law's defaults by jaxusv.laws)
-    params: Mapping[str, Any] = field(default_factory=dict, metadata={"help": "a table overriding the law's params by name; each value must have the shape of the law's default"})
+    params: Mapping[str, Any] = field(default_factory=dict, metadata={"type": "table", "help": "a table overriding the law's params by name; each value must have the shape of the law's default"})
 
     def ks_bound(self, region: Region) -> tuple:
         return tuple(math.log1p(o) / (R - s) for o, s, R in zip(self.omega, self.sigma, region.bounds()))

@@ -93,7 +93,7 @@ def _bounds(name: str, raw) -> tuple:
 @dataclass(frozen=True)
 class Tuning(_Keys):
     free: tuple = _opt(TUNABLE, help="the law's params to tune (for RC and NTTC a subset of eps, beta, ks); the others stay fixed")
-    bounds: tuple = _opt((), table_default="{}", help="[tuning.bounds]: a table param = [lo, hi] (numbers, or lists per element) of per-param boxes, in the param's units")
+    bounds: tuple = _opt((), table_default="{}", type="table of [lo, hi]", help="[tuning.bounds]: a table param = [lo, hi] (numbers, or lists per element) of per-param boxes, in the param's units")
 
     @classmethod
     def from_table(cls, name: str, raw: Mapping) -> "Tuning":
