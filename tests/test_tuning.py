@@ -91,11 +91,12 @@ def test_lag_allows_continuous_mode():
 # ----------------------------------------------------------------------------- size of a run
 
 @pytest.mark.parametrize("changes, culprit", [
-    ({"tuning.horizon": 1e9}, "tuning.horizon"),                  # ran for ever with no progress
+    # horizons of 1e7 s: 2e9 steps of 5 ms, the most an int32 step counter holds being 2.1e9
+    ({"tuning.horizon": 1e7}, "tuning.horizon"),                  # ran for ever with no progress
     ({"tuning.iterations": 10**7}, "tuning.iterations"),
     ({"tuning.seeds_per_iteration": 10**6, "tuning.mode": "fd"}, "tuning.seeds_per_iteration"),
     ({"tuning.eval_trajectories": 10**6}, "tuning.eval_trajectories"),
-    ({"tuning.eval_horizon": 1e8}, "tuning.eval_horizon"),
+    ({"tuning.eval_horizon": 1e7}, "tuning.eval_horizon"),
 ])
 def test_a_run_that_cannot_finish_is_refused_with_its_estimate(changes, culprit):
     with pytest.raises(ConfigError) as e:
