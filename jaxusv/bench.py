@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from .commands import command
 from .config import ConfigError
 
 #: Batch sizes measured by default.
@@ -58,8 +57,6 @@ def add_arguments(p: argparse.ArgumentParser, common=None) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
-@command("bench", "benchmark the batched JAX rollout against Numba / NumPy peers (Table 2 scenario; "
-                  "harness in the repository's benchmarks/)", add_arguments)
 def cmd_bench(args) -> int:
     try:
         harness = importlib.import_module("benchmarks.cli")

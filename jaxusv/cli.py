@@ -13,7 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Optional
 
-from . import io
+from . import commands, io
 from .config import ConfigError, load_config, parse_assignments
 from .io import OutputError
 
@@ -58,8 +58,6 @@ def _parser() -> argparse.ArgumentParser:
                    help="Monte Carlo over wave seeds 0..N-1 at every level: means with 95 %% CIs and paired changes")
     p.add_argument("--json", metavar="FILE", help="also write the study as JSON (a regular file, replaced atomically; "
                    "through a symbolic link, the file it points to)")
-
-    from . import commands
 
     commands.register(sub, _common)
     return ap
@@ -122,7 +120,6 @@ COMMANDS = {"simulate": cmd_simulate, "convergence": cmd_convergence}
 
 
 def main(argv=None) -> int:
-    from . import commands
     from . import xla_flags
 
     xla_flags.apply()  # the rollout's XLA CPU options, before JAX starts its backend
@@ -139,7 +136,7 @@ def main(argv=None) -> int:
     try:
         use_compilation_cache()
         args = _parser().parse_args(argv)
-        handler = COMMANDS.get(args.command) or commands.HANDLERS[args.command]
+        handler = COMMANDS.get(args.command) or commands.handler(args.command)
         with warnings.catch_warnings():
             if not traceback:  # NumPy's empty-slice / NaN warnings are not the user's business
                 warnings.filterwarnings("ignore", category=RuntimeWarning)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Mapping, Optional, Union
 
 
+from . import examples
 from .model import vessel as vs
 from .sim import integrators
 from .validate import INT32_MAX, ConfigError, check_count, check_number, check_value, key_name, plain, show  # noqa: F401 (re-exported)
@@ -395,8 +396,6 @@ def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optiona
         raise ConfigError(f"config: expected a Config, a TOML path or example name, a mapping of sections or None, "
                           f"got {type(source).__name__} {show(source)}", key="config")
     else:
-        from . import examples
-
         raw = read_toml(Path(examples.resolve(source)))  # a bare name such as "paper_waves": a shipped example
     return Config.from_dict(apply_changes(raw, plain(dict(changes or {}))))
 

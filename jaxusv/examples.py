@@ -18,8 +18,7 @@ import importlib.util
 from pathlib import Path
 from typing import Optional, Union
 
-from .commands import command
-from .config import ConfigError
+from .validate import ConfigError
 
 SUFFIX = ".toml"
 PACKAGE = "jaxusv.sweeps"
@@ -90,7 +89,6 @@ def _arguments(p, common) -> None:
     p.add_argument("name", nargs="?", help="print this example's TOML (to copy and edit) instead of the list")
 
 
-@command("sweeps", "list the example run definitions shipped with jaxusv (usable by bare name)", _arguments)
 def cmd_sweeps(args) -> int:
     if args.name:
         print(path(args.name).read_text(), end="")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import commands, io
+from . import io
 from .montecarlo import plots as mcp
 
 KINDS = ("simulate", "montecarlo", "tune")
@@ -67,7 +67,6 @@ def plot(path, out=None, fmt: str = "png") -> list:
     return [mcp.save(fig, out / name, fmt) for name, fig in figs.items()]
 
 
-@commands.command("plot", "figures of a run directory: simulate, montecarlo or tune (PNG, PDF or SVG)", _args)
 def cmd_plot(args) -> int:
     files = plot(args.dir, args.out, args.format)
     if not args.quiet:

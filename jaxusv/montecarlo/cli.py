@@ -1,7 +1,6 @@
 """``jaxusv montecarlo CONFIG --out DIR`` (or ``--resume DIR``); ``jaxusv plot DIR`` is :mod:`jaxusv.plot_cli`."""
 from __future__ import annotations
 
-from .. import commands
 from ..config import ConfigError
 
 
@@ -46,7 +45,6 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-@commands.command("montecarlo", "batched Monte Carlo over wave seeds, perturbations and gain sets", _montecarlo_args)
 def cmd_montecarlo(args) -> int:
     from . import distributed
     from ..config import load_config, parse_assignments

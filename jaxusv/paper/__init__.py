@@ -32,7 +32,6 @@ statistics of recorded samples), :mod:`~jaxusv.paper.table2`,
 :mod:`~jaxusv.paper.catalogue` (the figure set), :mod:`~jaxusv.paper.report`
 (run and write everything), :mod:`~jaxusv.paper.cli` (the subcommand).
 """
-from . import cli  # noqa: F401  (registers ``jaxusv reproduce``)
 from . import figures
 from .catalogue import FIGURES, GALLERY, make_figures
 from .claims import build_claims

@@ -1,10 +1,9 @@
-"""The ``jaxusv reproduce`` subcommand (registered in :mod:`jaxusv.commands`)."""
+"""The ``jaxusv reproduce`` subcommand (listed in :data:`jaxusv.commands.TABLE`)."""
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
 
-from .. import commands
 from ..cli import MAX_LEVELS
 from ..config import ConfigError
 from ..montecarlo.section import PERTURBATION_STREAM
@@ -40,8 +39,6 @@ def _arguments(p, common) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
-@commands.command("reproduce", "rerun the paper's Section 4: Figures 4-18, Table 2 with Monte Carlo, claims, "
-                  "sensitivity to the paper's gaps", _arguments)
 def cmd_reproduce(args) -> int:
     size = QUICK if args.quick else FULL
     changes = {}

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import commands
 from ..config import ConfigError
 from .checkpoint import recorded_config
 
@@ -73,8 +72,6 @@ def format_report(summary: dict) -> str:
     return "\n".join(lines)
 
 
-@commands.command("tune", "tune a law's params (RC, NTTC: beta, eps, K_s) by gradients of the closed-loop cost "
-                          "([tuning] section)", _args)
 def cmd_tune(args) -> int:
     import sys
 
