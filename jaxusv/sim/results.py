@@ -11,6 +11,7 @@ law's state flattened (its leaves in pytree order, each row-major) on ``state``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import NamedTuple, Optional
@@ -18,6 +19,10 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from .. import io
+from ..config import Config, load_config
+
+#: Names of the recorded time series, each (n_trajectories, n_samples, k) (t: (n_traj, n_samples)).
+RECORD_FIELDS = ("t", "eta", "nu", "tau", "delta_eta", "theta_hat")
 
 #: Component labels of each vector dimension.
 COMPONENTS = {
@@ -144,6 +149,32 @@ def frame(ds, rows: tuple):
 SUMMARY, TRAJECTORIES = "summary.json", "trajectories.npz"
 
 
+@dataclasses.dataclass
+class Result:
+    """Outcome of :func:`simulate`: one trajectory, arrays with a leading axis of 1."""
+
+    config: Config
+    metrics: dict      # name -> np.ndarray (1, ...) per-trajectory metrics
+    record: dict       # name -> np.ndarray (1, n_samples, k); empty if not recorded
+    seeds: list
+    wall_time_s: float      # compile + run
+    compile_time_s: float = float("nan")
+    law: str = ""           # the name of the law that ran ("user" for a law_fn)
+    law_origin: str = ""    # where it came from: "builtin", "module:attribute", "python" or "law_fn"
+    integrator: object = None  # the integrator object that ran (jaxusv.sim.integrators)
+
+    def __getitem__(self, name):
+        return self.record[name] if name in self.record else self.metrics[name]
+
+    def to_xarray(self):
+        """The run as an ``xarray.Dataset``: labelled pose / dof dimensions, units (needs xarray)."""
+        return to_xarray(self)
+
+    def to_dataframe(self):
+        """The recorded samples as a tidy ``pandas.DataFrame``, one row per time sample."""
+        return to_dataframe(self)
+
+
 def is_simulate_dir(path) -> bool:
     return _kind(Path(path)) == "simulate"
 
@@ -157,10 +188,7 @@ def _kind(path: Path) -> Optional[str]:
 
 def load(path):
     """Read a ``jaxusv simulate`` directory (summary.json, trajectories.npz if recorded) as a
-    :class:`~jaxusv.sim.simulate.Result` (JSON nulls back to NaN)."""
-    from ..config import load_config
-    from .simulate import RECORD_FIELDS, Result
-
+    :class:`Result` (JSON nulls back to NaN)."""
     path = Path(path)
     try:
         summary = json.loads((path / SUMMARY).read_text())

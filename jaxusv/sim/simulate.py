@@ -1,7 +1,6 @@
 """Python API for single runs: config in, NumPy arrays and metrics out, no files."""
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from typing import Callable, Optional
@@ -10,11 +9,9 @@ import jax
 import numpy as np
 
 from ..config import Config, load_config
+from .results import RECORD_FIELDS, Result  # noqa: F401 (re-exported: the public path of Result)
 from .rollout import Rollout, rollout
 from .scenario import build, check_size
-
-#: Names of the recorded time series, each (n_trajectories, n_samples, k) (t: (n_traj, n_samples)).
-RECORD_FIELDS = ("t", "eta", "nu", "tau", "delta_eta", "theta_hat")
 
 
 def trajectory_key(seed: int, index):
@@ -27,36 +24,6 @@ def trajectory_key(seed: int, index):
 def run_one(settings, params, key, checkpoint: bool = False) -> Rollout:
     """Jitted :func:`jaxusv.sim.rollout.rollout` (compiled once per Settings)."""
     return rollout(settings, params, key, checkpoint=checkpoint)
-
-
-@dataclasses.dataclass
-class Result:
-    """Outcome of :func:`simulate`: one trajectory, arrays with a leading axis of 1."""
-
-    config: Config
-    metrics: dict      # name -> np.ndarray (1, ...) per-trajectory metrics
-    record: dict       # name -> np.ndarray (1, n_samples, k); empty if not recorded
-    seeds: list
-    wall_time_s: float      # compile + run
-    compile_time_s: float = float("nan")
-    law: str = ""           # the name of the law that ran ("user" for a law_fn)
-    law_origin: str = ""    # where it came from: "builtin", "module:attribute", "python" or "law_fn"
-    integrator: object = None  # the integrator object that ran (jaxusv.sim.integrators)
-
-    def __getitem__(self, name):
-        return self.record[name] if name in self.record else self.metrics[name]
-
-    def to_xarray(self):
-        """The run as an ``xarray.Dataset``: labelled pose / dof dimensions, units (needs xarray)."""
-        from .results import to_xarray
-
-        return to_xarray(self)
-
-    def to_dataframe(self):
-        """The recorded samples as a tidy ``pandas.DataFrame``, one row per time sample."""
-        from .results import to_dataframe
-
-        return to_dataframe(self)
 
 
 def simulate(config=None, *, changes: Optional[dict] = None, trajectory_fn: Optional[Callable] = None,
