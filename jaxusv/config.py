@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
 import math
 import os
 import re
@@ -14,6 +15,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Mapping, Optional, Union
 
 
@@ -140,22 +142,21 @@ SECTIONS: dict[str, type] = {
     "simulation": Simulation, "vessel": Vessel, "initial": Initial, "trajectory": Trajectory,
     "region": Region, "controller": Controller, "actuator": Actuator, "waves": Waves,
 }
-#: Sections owned by other modules (validated there), registered by name:
-#: module jaxusv.<name> defines the section class and adds it here on import.
-EXTRA_SECTIONS: dict[str, type] = {}
-_EXTRA_MODULES = {"montecarlo": "jaxusv.montecarlo", "tuning": "jaxusv.tuning"}
+#: Sections owned by the application packages (validated there): name -> (module, class).
+#: A caller hands its own with ``sections=``; without it, a name of this table is imported the
+#: first time a config has that section.
+OWNED_SECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType({
+    "montecarlo": ("jaxusv.montecarlo.section", "MonteCarlo"),
+    "tuning": ("jaxusv.tuning.section", "Tuning"),
+})
 
 
-def _extra_section(name: str):
-    if name not in EXTRA_SECTIONS and name in _EXTRA_MODULES:
-        import importlib
-
-        try:
-            importlib.import_module(_EXTRA_MODULES[name])
-        except ModuleNotFoundError as e:
-            if e.name != _EXTRA_MODULES[name]:
-                raise
-    return EXTRA_SECTIONS.get(name)
+def owned_section(name: str) -> Optional[type]:
+    """The section class of :data:`OWNED_SECTIONS` called ``name`` (None for another name)."""
+    if name not in OWNED_SECTIONS:
+        return None
+    module, attribute = OWNED_SECTIONS[name]
+    return getattr(importlib.import_module(module), attribute)
 
 
 def parse_section(name: str, cls: type, raw: Any):
@@ -214,28 +215,32 @@ class Config:
     waves: Waves = field(default_factory=Waves)
     extra: Mapping[str, Any] = field(default_factory=dict)  # e.g. [montecarlo], [tuning]
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    #: the section classes handed to :meth:`from_dict` (None: :data:`OWNED_SECTIONS`), kept for :meth:`updated`
+    sections: Optional[Mapping[str, type]] = field(default=None, compare=False, repr=False)
 
     # -- construction -----------------------------------------------------------
     @classmethod
-    def from_dict(cls, raw: Mapping[str, Any]) -> "Config":
+    def from_dict(cls, raw: Mapping[str, Any], sections: Optional[Mapping[str, type]] = None) -> "Config":
+        """Validate ``raw`` (section name -> table); ``sections`` (name -> dataclass) are the sections
+        other packages own, parsed into :attr:`extra`; None means :data:`OWNED_SECTIONS`."""
         if not isinstance(raw, Mapping):
             raise ConfigError("config: expected a table of sections", key="config")
-        sections, extra = {}, {}
+        parsed, extra = {}, {}
         for name, table in raw.items():
             if name in SECTIONS:
-                sections[name] = parse_section(name, SECTIONS[name], table)
-            elif _extra_section(name) is not None:
-                extra[name] = parse_section(name, EXTRA_SECTIONS[name], table)
+                parsed[name] = parse_section(name, SECTIONS[name], table)
+            elif (owned := owned_section(name) if sections is None else sections.get(name)) is not None:
+                extra[name] = parse_section(name, owned, table)
             else:
-                allowed = ", ".join(list(SECTIONS) + list(_EXTRA_MODULES))
+                allowed = ", ".join(list(SECTIONS) + list(OWNED_SECTIONS if sections is None else sections))
                 raise ConfigError(f"[{name}]: unknown section; allowed sections: {allowed}", key=f"[{name}]")
-        cfg = cls(**sections, extra=extra, raw=copy.deepcopy(dict(raw)))
+        cfg = cls(**parsed, extra=extra, raw=copy.deepcopy(dict(raw)), sections=sections)
         cfg.check()
         return cfg
 
     def updated(self, changes: Mapping[str, Any]) -> "Config":
         """A new, re-validated Config with ``{"section.key": value}`` changes applied."""
-        return Config.from_dict(apply_changes(self.raw, plain(dict(changes or {}))))
+        return Config.from_dict(apply_changes(self.raw, plain(dict(changes or {}))), self.sections)
 
     # -- cross-field feasibility -----------------------------------------------
     def check(self) -> None:
@@ -386,8 +391,10 @@ def parse_assignments(items) -> dict:
     return out
 
 
-def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optional[Mapping[str, Any]] = None) -> Config:
-    """Read a TOML file (or take a dict; ``None`` = all defaults) and apply ``changes``."""
+def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optional[Mapping[str, Any]] = None,
+                sections: Optional[Mapping[str, type]] = None) -> Config:
+    """Read a TOML file (or take a dict; ``None`` = all defaults) and apply ``changes``;
+    ``sections`` as in :meth:`Config.from_dict`."""
     if source is None:
         raw = {}
     elif isinstance(source, Mapping):
@@ -397,7 +404,7 @@ def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optiona
                           f"got {type(source).__name__} {show(source)}", key="config")
     else:
         raw = read_toml(Path(examples.resolve(source)))  # a bare name such as "paper_waves": a shipped example
-    return Config.from_dict(apply_changes(raw, plain(dict(changes or {}))))
+    return Config.from_dict(apply_changes(raw, plain(dict(changes or {}))), sections)
 
 
 def read_toml(path: Path) -> dict:

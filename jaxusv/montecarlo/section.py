@@ -1,5 +1,6 @@
 """The ``[montecarlo]`` config section: parsed and validated into :class:`MonteCarlo`
-(registered in ``config.EXTRA_SECTIONS``; ``jaxusv.config`` imports this package lazily)."""
+(listed in ``config.OWNED_SECTIONS``, which imports this module the first time a config has
+the section)."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,7 +9,6 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
-from .. import config as config_mod
 from ..config import BUILTIN_LAWS, Config, ConfigError, Controller, check_number
 from ..model import vessel as vs
 from ..model.control import Gains
@@ -203,7 +203,6 @@ class MonteCarlo:
         return out
 
 
-config_mod.EXTRA_SECTIONS["montecarlo"] = MonteCarlo
 
 
 def level_label(level) -> str:

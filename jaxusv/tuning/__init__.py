@@ -2,7 +2,7 @@
 
 Modules, by role:
 
-- :mod:`.section`: the ``[tuning]`` dataclass (registered in ``config.EXTRA_SECTIONS``), ``TUNABLE``;
+- :mod:`.section`: the ``[tuning]`` dataclass (listed in ``config.OWNED_SECTIONS``), ``TUNABLE``;
 - :mod:`.space`: the free gains as a ``Gains`` pytree of log-coordinates, their box (R7, R12, R13);
 - :mod:`.barrier`: the reference-speed barrier on eps, derived from the model;
 - :mod:`.samples`: wave keys and perturbed vessels (Monte Carlo conventions, disjoint streams);

@@ -1,5 +1,5 @@
 """The ``[tuning]`` config section: a frozen dataclass validated once at the edge and
-registered in :data:`jaxusv.config.EXTRA_SECTIONS` at import."""
+listed in :data:`jaxusv.config.OWNED_SECTIONS`."""
 from __future__ import annotations
 
 import dataclasses
@@ -193,7 +193,6 @@ class Tuning(_Keys):
         return out
 
 
-config_mod.EXTRA_SECTIONS["tuning"] = Tuning
 
 
 def section(cfg: Config) -> Tuning:
