@@ -9,13 +9,19 @@ import argparse
 import os
 import sys
 import tempfile
+import traceback as tb
 import warnings
 from pathlib import Path
 from typing import Optional
 
-from . import commands, io
+import jax
+
+from . import __version__, commands, io, xla_flags
 from .config import ConfigError, load_config, parse_assignments
-from .io import OutputError
+from .io import OutputError, prepare_dir, write_json, write_run
+from .sim.convergence import R15_DTS, format_status, format_study, status, study
+from .sim.scenario import settings
+from .sim.simulate import simulate
 
 EXIT_INPUT = 2
 #: dt / 2^(levels - 1) multiplies the step count by 2^(levels - 1): 2048x at 12.
@@ -33,8 +39,6 @@ def _common(p: argparse.ArgumentParser, out: bool = True) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import __version__
-
     ap = argparse.ArgumentParser(
         prog="jaxusv", description="Simulate, Monte Carlo, tune and benchmark RC / NTTC region tracking of the "
                                    "CyberShip II model ship.")
@@ -68,12 +72,6 @@ def _load(args):
 
 
 def cmd_simulate(args) -> int:
-    from .io import prepare_dir, write_run
-    from .sim.simulate import simulate
-
-    from .sim.convergence import format_status, status
-    from .sim.scenario import settings
-
     cfg = _load(args)
     s = settings(cfg, record=False)  # the law and the integrator, resolved and checked before anything is written
     out = prepare_dir(args.out, args.force)
@@ -92,11 +90,6 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_convergence(args) -> int:
-    from .sim.convergence import format_study, study
-    from .io import write_json
-
-    from .sim.convergence import R15_DTS
-
     if not 2 <= args.levels <= MAX_LEVELS:
         raise ConfigError(f"--levels: must lie in [2, {MAX_LEVELS}], got {args.levels}", key="--levels")
     for dt in args.dt or ():
@@ -120,12 +113,8 @@ COMMANDS = {"simulate": cmd_simulate, "convergence": cmd_convergence}
 
 
 def main(argv=None) -> int:
-    from . import xla_flags
-
     xla_flags.apply()  # the rollout's XLA CPU options, before JAX starts its backend
     xla_flags.use_all_cores()  # one CPU device per core, if JAX has not started yet
-    import jax
-
     jax.config.update("jax_enable_x64", True)  # float64 is the default precision
     argv = list(sys.argv[1:] if argv is None else argv)
     traceback = "--traceback" in argv  # before or after the subcommand
@@ -143,8 +132,6 @@ def main(argv=None) -> int:
             return handler(args)
     except (ConfigError, OutputError) as e:
         if traceback:  # the traceback instead of the one line; the exit status stays that of bad input
-            import traceback as tb
-
             tb.print_exc()
         else:
             print(f"jaxusv: error: {_one_line(str(e))}", file=sys.stderr)
@@ -175,8 +162,6 @@ def use_compilation_cache() -> None:
     """Turn on JAX's persistent compilation cache so a second run of the same shapes skips
     XLA compilation (seconds per kernel); a cache directory set through JAX's own
     configuration is left as it is."""
-    import jax
-
     if jax.config.jax_compilation_cache_dir:
         return
     path = cache_dir()

@@ -20,6 +20,7 @@ from typing import Any, Mapping, Optional, Union
 
 
 from . import examples
+from .model import stability
 from .model import vessel as vs
 from .sim import integrators
 from .validate import INT32_MAX, ConfigError, check_count, check_number, check_value, key_name, plain, show  # noqa: F401 (re-exported)
@@ -244,8 +245,6 @@ class Config:
 
     # -- cross-field feasibility -----------------------------------------------
     def check(self) -> None:
-        from .model import stability
-
         sim, ctl, reg = self.simulation, self.controller, self.region
         if ctl.law not in BUILTIN_LAWS and not is_law_spec(ctl.law):
             raise ConfigError(f"controller.law: got {show(ctl.law)}; allowed: {', '.join(map(repr, BUILTIN_LAWS))}, "

@@ -25,7 +25,10 @@ import tempfile
 from pathlib import Path
 from typing import Optional
 
+import jax
 import numpy as np
+
+from . import __version__
 
 #: Present in an output directory while a run writes to it; holds the writer's pid.
 LOCK = ".jaxusv.lock"
@@ -295,10 +298,6 @@ def peak_rss_mib() -> Optional[float]:
 
 
 def provenance(seeds=None) -> dict:
-    import jax
-
-    from . import __version__
-
     devices = jax.devices()
     return {
         "package": "jaxusv", "version": __version__, "jax": jax.__version__, "numpy": np.__version__,

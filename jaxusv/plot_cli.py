@@ -19,6 +19,7 @@ import numpy as np
 
 from . import io
 from .montecarlo import plots as mcp
+from .sim import results
 
 KINDS = ("simulate", "montecarlo", "tune")
 
@@ -91,8 +92,6 @@ def simulate_figures(path: Path) -> dict:
     """{"path", "errors", "inputs": Figure} of a simulate run directory (needs its trajectories.npz;
     NumPy and Matplotlib only)."""
     from matplotlib.figure import Figure
-
-    from .sim import results
 
     try:
         res = results.load(path)

@@ -1,7 +1,8 @@
 """``jaxusv montecarlo CONFIG --out DIR`` (or ``--resume DIR``); ``jaxusv plot DIR`` is :mod:`jaxusv.plot_cli`."""
 from __future__ import annotations
 
-from ..config import ConfigError
+from ..config import ConfigError, load_config, parse_assignments
+from . import distributed
 
 
 def _montecarlo_args(p, common) -> None:
@@ -46,9 +47,6 @@ def format_summary(summary: dict) -> str:
 
 
 def cmd_montecarlo(args) -> int:
-    from . import distributed
-    from ..config import load_config, parse_assignments
-
     if bool(args.out) == bool(args.resume):
         raise ConfigError("montecarlo: give either --out DIR (new run) or --resume DIR")
     index, count = distributed.initialize(args.coordinator, args.num_processes, args.process_id, args.distributed)

@@ -16,8 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import io
-from ..config import Config, ConfigError
+from ..config import Config, ConfigError, load_config
 from ..model.control import Gains
+from ..model.law import fingerprint as law_fingerprint
 from .space import coordinates_like, free_names, leaf
 
 FORMAT = 2
@@ -37,8 +38,6 @@ def fingerprint(cfg: Config) -> str:
 def law_identity(law) -> str:
     """What identifies a user law across a resume (its name, origin and a digest of its code, params
     and state: :func:`jaxusv.model.law.fingerprint`); "" for the built-in laws (the config names them)."""
-    from ..model.law import fingerprint as law_fingerprint
-
     if law is None or law.builtin:
         return ""
     return json.dumps(law_fingerprint(law), sort_keys=True)
@@ -77,8 +76,6 @@ def _first_line(e: Exception) -> str:
 def check_run_config(out, cfg: Config) -> None:
     """Refuse to resume run directory ``out`` with a config other than the one it recorded
     (``tuning.`` RESUMABLE keys may change), checkpoint or not."""
-    from ..config import load_config
-
     path = Path(out) / "config.json"
     try:
         recorded = load_config(recorded_config(out))

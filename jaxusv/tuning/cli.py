@@ -2,11 +2,13 @@
 (the run directory's files: :mod:`jaxusv.tuning.pipeline`)."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError
+from .. import tuning as tu
+from ..config import ConfigError, load_config, parse_assignments
 from .checkpoint import recorded_config
 
 
@@ -73,11 +75,6 @@ def format_report(summary: dict) -> str:
 
 
 def cmd_tune(args) -> int:
-    import sys
-
-    from .. import tuning as tu
-    from ..config import load_config, parse_assignments
-
     if bool(args.out) == bool(args.resume):
         raise ConfigError("tune: give either --out DIR (new run) or --resume DIR")
     changes = parse_assignments(args.changes)

@@ -15,6 +15,8 @@ from types import SimpleNamespace
 import jax.numpy as jnp
 import numpy as np
 
+from .. import montecarlo
+from ..config import load_config
 from .objective import Problem, per_trajectory
 from .space import gains_dict
 
@@ -38,9 +40,6 @@ def montecarlo_config(pb: Problem, zs, n: int, horizon: float) -> dict:
 def montecarlo_metrics(pb: Problem, zs, n: int, horizon: float, out) -> dict:
     """Per-trajectory results (G, n) of the coordinate pytrees ``zs`` (the keys of
     :func:`jaxusv.tuning.evaluation.batch_metrics`), computed by ``jaxusv.montecarlo.run`` into ``out``."""
-    from .. import montecarlo
-    from ..config import load_config
-
     res = montecarlo.run(load_config(montecarlo_config(pb, zs, n, horizon)), out, force=True, quiet=True)
     m = {k: np.asarray(v)[:, 0, 0] for k, v in res.metrics[pb.cfg.controller.law].items()}  # (G, L, P, S)
     t = per_trajectory(SimpleNamespace(**{k: jnp.asarray(v) for k, v in m.items()}), pb.weights)
