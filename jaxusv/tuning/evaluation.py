@@ -11,7 +11,9 @@ import jax
 import numpy as np
 
 from ..model.control import Gains
+from ..sim.convergence import status
 from ..sim.rollout import Params, Settings
+from ..stats import mean_ci, wilson
 from .heldout import HELD_OUT_SEED, montecarlo_metrics
 from .objective import Problem, Weights, grid_metrics, per_trajectory, tuning_settings
 from .samples import HELD_OUT_OFFSET, SEARCH_OFFSET, Samples, samples
@@ -77,8 +79,6 @@ def random_search(pb: Problem, n_rollouts: int, progress: bool = False) -> dict:
 
 def paired(a, b, base_mean: Optional[float] = None) -> dict:
     """Paired difference b - a: mean with its 95 % Student-t CI, and the same as % of mean(a)."""
-    from ..stats import mean_ci
-
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     keep = np.isfinite(a) & np.isfinite(b)
     d = b[keep] - a[keep]
@@ -98,8 +98,6 @@ def held_out(pb: Problem, candidates: Mapping[str, Gains], montecarlo_dir=None) 
 
     With ``montecarlo_dir`` the trajectories run through the Monte Carlo engine into that directory
     (:mod:`.heldout`: its own seed stream); otherwise in process on the ``HELD_OUT_OFFSET`` stream."""
-    from ..stats import wilson
-
     tc, cfg = pb.tc, pb.cfg
     n = tc.eval_trajectories
     horizon = tc.eval_horizon if tc.eval_horizon is not None else cfg.simulation.t_final
@@ -114,8 +112,6 @@ def held_out(pb: Problem, candidates: Mapping[str, Gains], montecarlo_dir=None) 
         smp = samples(pb.base, pb.seed, HELD_OUT_OFFSET + np.arange(n), tc.perturbation)
         res = batch_metrics(pb, settings, [candidates[k] for k in names], smp)
         where = {"engine": "in-process", "indices": [HELD_OUT_OFFSET, HELD_OUT_OFFSET + n]}
-    from ..sim.convergence import status
-
     conv = {k: res.pop(k) for k in CONVERGENCE_KEYS if k in res}
     out = {"n": n, "horizon": horizon, **where, "wall_s": 0.0, "per_trajectory": {}, "summary": {}, "paired": {},
            "convergence": status(settings, conv) if len(conv) == len(CONVERGENCE_KEYS) else None}

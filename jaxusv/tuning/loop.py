@@ -32,11 +32,14 @@ from typing import NamedTuple, Optional
 
 import jax
 import numpy as np
+import optax
 
 from ..model.control import Gains
 from . import estimators
 from .checkpoint import load_checkpoint, save_checkpoint
+from .evaluation import batch_metrics
 from .objective import Problem, training_samples
+from .samples import SCREEN_OFFSET, samples
 from .section import Tuning
 from .space import as_lists, coordinates_like, flat, gains_dict, project, unflat
 
@@ -53,8 +56,6 @@ class TuningStopped(RuntimeError):
 
 
 def optimizer(tc: Tuning):
-    import optax
-
     n = max(tc.iterations, 1)
     if tc.schedule == "constant":
         lr = tc.learning_rate
@@ -112,8 +113,6 @@ def _backtrack(pb: Problem, z: Gains, updates, smp, ref: dict):
     """(next z, the step fraction taken (0: dropped), step lengths checked): the projected step z + f u
     for f = 1, 1/2, ..., 2^-backtracks, the longest one feasible on the batch ``smp`` (one forward
     batch per length checked)."""
-    import optax
-
     tc = pb.tc
     for k in range(tc.backtracks + 1):
         f = 0.5 ** k
@@ -130,9 +129,6 @@ def screen(pb: Problem) -> dict:
     log-uniform within ``random_search_range`` of the initial coordinates, projected, on their own stream)
     and the initial coordinates, on one batch of the screen's own samples (common random numbers), among
     those that keep the region against the configured gains, finite and diverging nowhere."""
-    from .evaluation import batch_metrics
-    from .samples import SCREEN_OFFSET, samples
-
     tc, sp = pb.tc, pb.space
     B = tc.seeds_per_iteration
     rng = np.random.default_rng([pb.seed, 0x5C4EE7])
@@ -166,8 +162,6 @@ def optimise(pb: Problem, checkpoint_path=None, resume: bool = False, progress: 
 
     Raises :class:`TuningStopped` (after checkpointing) on a non-finite loss or gradient or a diverged
     trajectory; its ``.z`` are the last accepted gains (the initial ones if none was accepted)."""
-    import optax
-
     tc, sp = pb.tc, pb.space
     opt = optimizer(tc)
     z, state, start, history = sp.z0, opt.init(sp.z0), 0, []

@@ -24,12 +24,14 @@ import numpy as np
 
 from ..config import Config, ConfigError
 from ..model.control import Gains
+from ..model.law import Law, LawError
 from ..sim.batch import batch_axes, batched_rollout
 from ..sim.rollout import Params, Settings, rollout
+from ..sim.scenario import params, resolve_law, settings
 from .barrier import Barrier, eps_barrier
 from .samples import Samples, samples
 from .section import TUNABLE, Tuning, section
-from .space import Space, free_names, space, with_gains
+from .space import Space, free_names, law_space, space, with_gains
 
 
 class Weights(NamedTuple):
@@ -116,8 +118,6 @@ def sqrt_block(n_steps: int) -> int:
 def tuning_settings(cfg: Config, horizon: float, wave_hold: int = 1, record: bool = False,
                     block: Optional[int] = None, law=None) -> Settings:
     """Settings of a tuning rollout of ``horizon`` s (``law``: a :class:`jaxusv.Law`, default the config's)."""
-    from ..sim.scenario import settings
-
     s = settings(cfg, record=record, wave_hold=wave_hold, law=law)
     n = int(round(horizon / cfg.simulation.dt))
     block = block if block is not None else sqrt_block(n)
@@ -127,9 +127,6 @@ def tuning_settings(cfg: Config, horizon: float, wave_hold: int = 1, record: boo
 def resolve(cfg: Config, law=None):
     """The law a tuning run of ``cfg`` tunes (:func:`jaxusv.laws.for_config`): ``law`` (a Python
     :class:`jaxusv.Law`), else ``controller.law``; a bad one is one line (ConfigError)."""
-    from ..model.law import Law, LawError
-    from ..sim.scenario import resolve_law
-
     if law is not None and not isinstance(law, Law):
         raise ConfigError(f"tuning.run: law must be a jaxusv.Law, got {type(law).__name__}", key="law")
     if law is not None and law.builtin:
@@ -145,9 +142,6 @@ def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1, law=No
     """The tuning problem of ``cfg`` ([tuning] ``tc``, default the config's) for its ``controller.law``
     or the Python :class:`jaxusv.Law` ``law``.  The built-in laws tune [controller] gains in the
     model-derived box (R7, R12/R13, the barrier); a user law its named params (:func:`.space.law_space`)."""
-    from ..model.law import LawError
-    from ..sim.scenario import params
-    from .space import law_space
     from .work import check_work
 
     tc = tc if tc is not None else section(cfg)

@@ -22,13 +22,23 @@ import time
 from pathlib import Path
 from typing import NamedTuple, Optional
 
+import jax
 import numpy as np
 
+from .. import config as config_mod
 from .. import io
 from ..config import Config, ConfigError
 from ..model.control import Gains
+from ..sim.simulate import run_one
+from . import work as work_mod
 from .checkpoint import check_resumable, check_run_config, law_identity
-from .objective import Problem
+from .evaluation import held_out, random_search
+from .loop import TuningStopped, optimise
+from .objective import Problem, problem, resolve, tuning_settings
+from .outputs import gains_fragment, toml_text, tuned_config, write_text
+from .samples import HELD_OUT_OFFSET, samples
+from .section import section
+from .space import as_lists, gains_dict, with_gains
 
 
 class TuningResult(NamedTuple):
@@ -74,21 +84,12 @@ def header(cfg: Config, status: str) -> str:
 
 
 def _write_gains(out: Path, cfg: Config, gains: dict, status: str) -> None:
-    from .outputs import gains_fragment, toml_text, tuned_config, write_text
-
     write_text(out / "tuned_gains.toml", gains_fragment(gains, header(cfg, status)))
     write_text(out / "tuned_config.toml", toml_text(tuned_config(cfg, gains), header(cfg, status)))
 
 
 def _recorded(pb: Problem, z, index: int, horizon: float) -> dict:
     """Recorded t, tau of held-out sample ``index`` with coordinates z."""
-    import jax
-
-    from ..sim.simulate import run_one
-    from .objective import tuning_settings
-    from .samples import HELD_OUT_OFFSET, samples
-    from .space import with_gains
-
     s = tuning_settings(pb.cfg, horizon, record=True, law=None if pb.builtin else pb.law)
     smp = samples(pb.base, pb.seed, [HELD_OUT_OFFSET + index], pb.tc.perturbation)
     vessel = jax.tree_util.tree_map(lambda a: a[0], smp.vessels)
@@ -115,8 +116,7 @@ def _mode(pb: Problem, history: list) -> dict:
 
 def _stopped(out: Optional[Path], pb: Problem, e) -> None:
     """Write what a stopped run leaves: the last good gains, the history, its summary."""
-    from . import plots as tp
-    from .space import gains_dict
+    from . import plots as tp  # Matplotlib, needed only where figures are written
 
     if out is None:
         return
@@ -141,14 +141,7 @@ def run(config, law=None, out=None, *, resume: bool = False, force: bool = False
     config except ``tuning.iterations``, ``checkpoint_every`` and ``max_steps``).  ``quiet``: no
     progress bar or notes.  Raises :class:`jaxusv.tuning.TuningStopped` (after writing the last good
     gains) on a non-finite loss or gradient or a diverged trajectory."""
-    from .. import config as config_mod
-    from . import plots as tp
-    from .evaluation import held_out, random_search
-    from .loop import TuningStopped, optimise
-    from .objective import problem, resolve
-    from .section import section
-    from .space import as_lists, gains_dict
-    from . import work as work_mod
+    from . import plots as tp  # Matplotlib, needed only where figures are written
 
     cfg = config if isinstance(config, Config) else config_mod.load_config(config)
     tc = section(cfg)  # a missing [tuning] section is its defaults, checked like a written one
