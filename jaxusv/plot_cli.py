@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import commands, io
+from . import io
 from .montecarlo import plots as mcp
+from .sim import results
 
 KINDS = ("simulate", "montecarlo", "tune")
 
@@ -67,7 +68,6 @@ def plot(path, out=None, fmt: str = "png") -> list:
     return [mcp.save(fig, out / name, fmt) for name, fig in figs.items()]
 
 
-@commands.command("plot", "figures of a run directory: simulate, montecarlo or tune (PNG, PDF or SVG)", _args)
 def cmd_plot(args) -> int:
     files = plot(args.dir, args.out, args.format)
     if not args.quiet:
@@ -92,8 +92,6 @@ def simulate_figures(path: Path) -> dict:
     """{"path", "errors", "inputs": Figure} of a simulate run directory (needs its trajectories.npz;
     NumPy and Matplotlib only)."""
     from matplotlib.figure import Figure
-
-    from .sim import results
 
     try:
         res = results.load(path)

@@ -2,12 +2,13 @@
 (the run directory's files: :mod:`jaxusv.tuning.pipeline`)."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from .. import commands
-from ..config import ConfigError
+from .. import tuning as tu
+from ..config import ConfigError, load_config, parse_assignments
 from .checkpoint import recorded_config
 
 
@@ -73,14 +74,7 @@ def format_report(summary: dict) -> str:
     return "\n".join(lines)
 
 
-@commands.command("tune", "tune a law's params (RC, NTTC: beta, eps, K_s) by gradients of the closed-loop cost "
-                          "([tuning] section)", _args)
 def cmd_tune(args) -> int:
-    import sys
-
-    from .. import tuning as tu
-    from ..config import load_config, parse_assignments
-
     if bool(args.out) == bool(args.resume):
         raise ConfigError("tune: give either --out DIR (new run) or --resume DIR")
     changes = parse_assignments(args.changes)
