@@ -30,3 +30,8 @@ Modules, by role: :mod:`~benchmarks.machine` (CPU, peak estimate, memory),
 :mod:`~benchmarks.peers` (the peers timed), :mod:`~benchmarks.run` (the driver),
 :mod:`~benchmarks.report` (table, plots), :mod:`~benchmarks.cli`.
 """
+
+#: Batch sizes measured by default.
+DEFAULT_BATCHES = (256, 1024, 4096)
+#: Horizon (s) of the timed NumPy run by default.
+NUMPY_T_FINAL = 1.0

@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 import sys
 
-from jaxusv.bench import DEFAULT_BATCHES, NUMPY_T_FINAL
 from jaxusv.config import ConfigError, load_config, parse_assignments
 from jaxusv.io import write_json
 
+from . import DEFAULT_BATCHES, NUMPY_T_FINAL
 from .report import format_table, write_plots
 from .run import FIXED_STEP, run_bench, table2_config
 

@@ -9,10 +9,10 @@ import time
 import numpy as np
 
 from jaxusv import examples
-from jaxusv.bench import DEFAULT_BATCHES
 from jaxusv.config import Config, ConfigError, load_config
 from jaxusv.sim.scenario import check_precision
 
+from . import DEFAULT_BATCHES
 from .forward import cfg_with, jax_forward, recompilation_check, steps_for
 from .gradient import jax_gradients
 from .hlo import roofline
