@@ -1,4 +1,4 @@
-"""Example run definitions shipped with the package, and ``jaxusv sweeps``.
+"""Example run definitions shipped with the package (listed by ``jaxusv sweeps``).
 
 The TOML files of the repository's ``sweeps/`` folder are installed as the data
 package ``jaxusv.sweeps`` (``pyproject.toml`` maps it onto ``sweeps/``), so after a
@@ -83,23 +83,3 @@ def description(file: Path) -> str:
         if line:
             break
     return ""
-
-
-def _arguments(p, common) -> None:
-    p.add_argument("name", nargs="?", help="print this example's TOML (to copy and edit) instead of the list")
-
-
-def cmd_sweeps(args) -> int:
-    if args.name:
-        print(path(args.name).read_text(), end="")
-        return 0
-    where = folder()
-    if where is None:
-        raise ConfigError("sweeps: no shipped examples found (the jaxusv.sweeps data package is missing)",
-                          key="sweeps")
-    width = max(len(n) for n in names())
-    for name in names():
-        print(f"{name:<{width}}  {description(where / f'{name}{SUFFIX}')}")
-    example = "paper_waves" if "paper_waves" in names() else names()[0]
-    print(f"(in {where}; run one by name, e.g. jaxusv simulate {example} --out out)")
-    return 0

@@ -137,11 +137,9 @@ def config_markdown() -> str:
 
 def parser() -> argparse.ArgumentParser:
     """The ``jaxusv`` argument parser, as the command line builds it."""
-    import importlib
+    from jaxusv import cli
 
-    cli = importlib.import_module("jaxusv.cli")
-    build = getattr(cli, "parser", None) or getattr(cli, "_parser")
-    return build()
+    return cli.parser()
 
 
 def _subparsers(p: argparse.ArgumentParser):

@@ -30,7 +30,7 @@ statistics of recorded samples), :mod:`~jaxusv.paper.table2`,
 :mod:`~jaxusv.paper.mechanisms` (the reports), :mod:`~jaxusv.paper.series` and
 :mod:`~jaxusv.paper.figures` (one function per paper figure),
 :mod:`~jaxusv.paper.catalogue` (the figure set), :mod:`~jaxusv.paper.report`
-(run and write everything), :mod:`~jaxusv.paper.cli` (the subcommand).
+(run and write everything); the subcommand is :mod:`jaxusv.cli.reproduce`.
 """
 from . import figures
 from .catalogue import FIGURES, GALLERY, make_figures

@@ -12,7 +12,7 @@ Modules, by role:
 - :mod:`.evaluation`: random search and the held-out comparison; :mod:`.heldout`: held-out through the Monte Carlo engine;
 - :mod:`.work`: the size of a run, estimated and bounded before anything compiles;
 - :mod:`.pipeline`: :func:`run`, the whole pipeline as a library call (files only with ``out``);
-- :mod:`.outputs`: tuned gains as TOML; :mod:`.plots`, :mod:`.cli` (``jaxusv tune``, a thin wrapper of :func:`run`).
+- :mod:`.outputs`: tuned gains as TOML; :mod:`.plots` (``jaxusv tune``, :mod:`jaxusv.cli.tune`, is a thin wrapper of :func:`run`).
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from .config import ConfigError
+from ..config import ConfigError
 
 #: Batch sizes measured by default.
 DEFAULT_BATCHES = (256, 1024, 4096)
@@ -22,7 +22,7 @@ WHERE = ("the benchmark harness is not part of the installed package: it is the 
          "jaxusv repository; run `python -m benchmarks` (or `python -m jaxusv bench`) from a clone's root")
 
 
-def add_arguments(p: argparse.ArgumentParser, common=None) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``jaxusv bench`` / ``python -m benchmarks``."""
     p.add_argument("config", nargs="?", default=None,
                    help="TOML scenario (default: the Table 2 scenario, sweeps/paper_waves.toml)")

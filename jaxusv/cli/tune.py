@@ -9,10 +9,10 @@ import numpy as np
 
 from .. import tuning as tu
 from ..config import ConfigError, load_config, parse_assignments
-from .checkpoint import recorded_config
+from ..tuning.checkpoint import recorded_config
 
 
-def _args(p, common) -> None:
+def add_arguments(p) -> None:
     p.add_argument("config", nargs="?", help="TOML run definition with a [tuning] section "
                    "(optional with --resume: the run directory holds its config)")
     p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",

@@ -1,5 +1,5 @@
-"""``jaxusv plot DIR``: the figures of a run directory of ``jaxusv simulate``, ``jaxusv
-montecarlo`` or ``jaxusv tune``, the kind read from the directory's summary.json.
+"""The figures of a run directory of ``jaxusv simulate``, ``jaxusv montecarlo`` or ``jaxusv
+tune`` (``jaxusv plot DIR``), the kind read from the directory's summary.json.
 
 - simulate: the path of the ship and of the region centre, the tracking error and the
   inputs over time (held inputs of sampled control drawn as steps);
@@ -22,14 +22,6 @@ from .montecarlo import plots as mcp
 from .sim import results
 
 KINDS = ("simulate", "montecarlo", "tune")
-
-
-def _args(p, common) -> None:
-    p.add_argument("dir", help="a run directory of jaxusv simulate, montecarlo (merged) or tune")
-    p.add_argument("--out", help="where to write the figures (default: DIR/plots)")
-    p.add_argument("--format", default="png", choices=mcp.FORMATS,
-                   help="png (150 dpi, the default), pdf or svg")
-    p.add_argument("--quiet", action="store_true", help="do not list the files written")
 
 
 def kind_of(path) -> str:
@@ -66,13 +58,6 @@ def plot(path, out=None, fmt: str = "png") -> list:
     figs = simulate_figures(path) if kind == "simulate" else tune_figures(path)
     out = io.make_dir(Path(out) if out else path / "plots")
     return [mcp.save(fig, out / name, fmt) for name, fig in figs.items()]
-
-
-def cmd_plot(args) -> int:
-    files = plot(args.dir, args.out, args.format)
-    if not args.quiet:
-        print("\n".join(str(f) for f in files))
-    return 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,4 +156,4 @@ def tune_figures(path: Path) -> dict:
     return {"loss": fig}
 
 
-__all__ = ["plot", "kind_of", "cmd_plot", "simulate_figures", "tune_figures", "KINDS"]
+__all__ = ["plot", "kind_of", "simulate_figures", "tune_figures", "KINDS"]

@@ -1,11 +1,12 @@
-"""``jaxusv montecarlo CONFIG --out DIR`` (or ``--resume DIR``); ``jaxusv plot DIR`` is :mod:`jaxusv.plot_cli`."""
+"""``jaxusv montecarlo CONFIG --out DIR`` (or ``--resume DIR``): :func:`jaxusv.montecarlo.run` and its summary table."""
 from __future__ import annotations
 
+from .. import montecarlo as mc
 from ..config import ConfigError, load_config, parse_assignments
-from . import distributed
+from ..montecarlo import distributed
 
 
-def _montecarlo_args(p, common) -> None:
+def add_arguments(p) -> None:
     p.add_argument("config", nargs="?", help="TOML run definition with a [montecarlo] section "
                    "(optional with --resume: the run directory holds its config)")
     p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -50,8 +51,6 @@ def cmd_montecarlo(args) -> int:
     if bool(args.out) == bool(args.resume):
         raise ConfigError("montecarlo: give either --out DIR (new run) or --resume DIR")
     index, count = distributed.initialize(args.coordinator, args.num_processes, args.process_id, args.distributed)
-    from .. import montecarlo as mc
-
     out = args.out or args.resume
     changes = parse_assignments(args.changes)
     if args.config is not None:

@@ -1,15 +1,15 @@
-"""The ``jaxusv reproduce`` subcommand (listed in :data:`jaxusv.commands.TABLE`)."""
+"""``jaxusv reproduce --out DIR [--quick]``: :func:`jaxusv.paper.run` (or :func:`jaxusv.paper.rewrite`) with checked sizes."""
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
 
-from ..cli import MAX_LEVELS
 from ..config import ConfigError
 from ..montecarlo.section import PERTURBATION_STREAM
+from ..paper.report import rewrite, run
+from ..paper.scenarios import CACHE, FULL, QUICK
 from ..validate import INT64_MAX
-from .report import rewrite, run
-from .scenarios import CACHE, FULL, QUICK
+from .convergence import MAX_LEVELS
 
 
 #: Wave seeds of one Monte Carlo (montecarlo.seeds' bound) and worker threads.
@@ -17,7 +17,7 @@ MC_SEEDS_MAX = PERTURBATION_STREAM - 1
 MAX_JOBS = 256
 
 
-def _arguments(p, common) -> None:
+def add_arguments(p) -> None:
     """The options of ``jaxusv reproduce``."""
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")

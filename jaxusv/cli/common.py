@@ -1,0 +1,22 @@
+"""The arguments several subcommands share, and reading their config."""
+from __future__ import annotations
+
+import argparse
+
+from ..config import load_config, parse_assignments
+
+
+def add_config_arguments(p: argparse.ArgumentParser, out: bool = True) -> None:
+    """CONFIG, ``--set``, ``--quiet`` and, with ``out``, ``--out`` / ``--force`` (simulate, convergence)."""
+    p.add_argument("config", help="TOML run definition, or the name of a shipped example (jaxusv sweeps)")
+    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config key, e.g. --set controller.law=rc (repeatable)")
+    if out:
+        p.add_argument("--out", required=True, help="output directory")
+        p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def load(args):
+    """The config of the parsed arguments: CONFIG with the ``--set`` changes."""
+    return load_config(args.config, parse_assignments(args.changes))
