@@ -399,7 +399,7 @@ def test_max_substeps_past_int32_is_refused_on_the_command_line(tmp_path, capsys
 def test_integer_options_that_would_wrap_are_refused(tmp_path, capsys, monkeypatch, argv, culprit):
     import jax
 
-    from jaxusv.paper import cli as paper_cli
+    from jaxusv.cli import reproduce as paper_cli
     from jaxusv.sim import convergence
 
     def must_not_run(*a, **k):

@@ -9,7 +9,7 @@ import pytest
 
 from jaxusv import io
 from jaxusv import montecarlo as mc
-from jaxusv import plot_cli
+from jaxusv import plots as plot_cli
 from jaxusv.cli import main
 from jaxusv.config import load_config
 from jaxusv.montecarlo import plots as mcp
