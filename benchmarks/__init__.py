@@ -1,7 +1,7 @@
 """The benchmark harness of jaxusv: throughput of the batched JAX rollout against
 hand-written CPU peers.  It lives in the repository, not in the installed package; run
-it from the repository root as ``python -m benchmarks [options]`` (or ``jaxusv bench``
-from a clone, through ``python -m jaxusv``).  Options and outputs: benchmarks/README.md.
+it from the repository root as ``python -m benchmarks [options]``; it imports jaxusv, and
+jaxusv never imports it.  Options and outputs: benchmarks/README.md.
 
 Workload: the Table 2 scenario (NTTC, waves, straight line, dt = 0.005 s, 200 s;
 ``sweeps/paper_waves.toml``), every trajectory with its own wave-noise key, all other

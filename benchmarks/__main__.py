@@ -1,7 +1,5 @@
-"""``python -m benchmarks [options]`` from the repository root: ``jaxusv bench [options]``
-(the command line sets the XLA options, float64 and one CPU device per core)."""
-import sys
+"""``python -m benchmarks [options]`` from the repository root (the command line's set-up:
+the XLA options, float64 and one CPU device per core; see :mod:`benchmarks.cli`)."""
+from .cli import main
 
-from jaxusv.cli import main
-
-raise SystemExit(main(["bench", *sys.argv[1:]]))
+raise SystemExit(main())

@@ -1,16 +1,71 @@
-"""``jaxusv bench`` / ``python -m benchmarks``: the arguments (defined by the thin entry
-:mod:`jaxusv.bench`, which the installed package keeps) run through the harness."""
+"""``python -m benchmarks [options]`` (from the repository root): the options of the harness,
+checked, and the benchmark run with them.
+
+:func:`main` runs through :func:`jaxusv.cli.run`, so the harness gets the command line's set-up
+(JAX's 64-bit mode, the XLA CPU options, one CPU device per core, the compilation cache) and
+its errors (one line naming the option, exit status 2; ``--traceback`` for the traceback)."""
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 
+from jaxusv import cli
 from jaxusv.config import ConfigError, load_config, parse_assignments
 from jaxusv.io import write_json
 
 from . import DEFAULT_BATCHES, NUMPY_T_FINAL
 from .report import format_table, write_plots
 from .run import FIXED_STEP, run_bench, table2_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``python -m benchmarks``."""
+    p.add_argument("config", nargs="?", default=None,
+                   help="TOML scenario (default: the Table 2 scenario, sweeps/paper_waves.toml)")
+    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config key (repeatable)")
+    p.add_argument("--batch", type=int, nargs="+", default=list(DEFAULT_BATCHES),
+                   help="batch sizes (default " + " ".join(map(str, DEFAULT_BATCHES)) + ")")
+    p.add_argument("--t-final", type=float, default=None,
+                   help="timed horizon in s (default: the scenario's 200 s); full-horizon walls are extrapolated")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement; the median is reported")
+    p.add_argument("--precision", choices=("float64", "float32"), default=None, help="JAX precision (peers: float64)")
+    p.add_argument("--json", metavar="FILE", help="write the full results as JSON")
+    p.add_argument("--plots", metavar="DIR", help="write throughput_vs_batch.png and wall_vs_horizon.png")
+    p.add_argument("--horizons", type=float, nargs="+", default=None,
+                   help="horizons (s) for the wall-vs-horizon sweep (default with --plots: t_final x 1/4, 1/2, 1)")
+    p.add_argument("--quick", action="store_true",
+                   help="reduced CI form: one small batch, a short horizon, both peers, everything else small")
+    p.add_argument("--numpy-t-final", type=float, default=NUMPY_T_FINAL,
+                   help=f"horizon (s) of the timed NumPy run (default {NUMPY_T_FINAL:g})")
+    p.add_argument("--grad-batch", type=int, default=None, help="batch of the gradient benchmark (default: smallest --batch)")
+    p.add_argument("--grad-t-final", type=float, default=None, help="horizon (s) of the gradient benchmark (default: --t-final)")
+    p.add_argument("--numba-threads", type=int, default=None, help="Numba threads (default: all cores)")
+    p.add_argument("--grad", action="store_true", default=None, help="include the gradient benchmark with --quick")
+    for flag, what in (("numba", "the Numba peer"), ("numpy", "the NumPy peer"), ("grad", "the gradient benchmark"),
+                       ("roofline", "the roofline (3 extra compiles)"), ("recompile", "the recompilation check")):
+        p.add_argument(f"--no-{flag}", action="store_true", help=f"skip {what}")
+    p.add_argument("--lane-sweep", type=int, nargs="+", default=None, metavar="WIDTH",
+                   help="instead of the benchmark: steps/s of RK4 and the adaptive integrator at these lane "
+                        "widths (vmapped trajectories on one device; e.g. 1 32 256 1024 4096 on a GPU)")
+    p.add_argument("--lane-sweep-t-final", type=float, default=1.0,
+                   help="horizon (s) of each lane-sweep point (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m benchmarks``."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description="Benchmark the batched JAX rollout against "
+                                "Numba / NumPy peers (Table 2 scenario); outputs: benchmarks/README.md.")
+    p.add_argument("--traceback", action="store_true", help="show Python tracebacks on errors")
+    add_arguments(p)
+    return p
+
+
+def main(argv=None) -> int:
+    """``python -m benchmarks [options]``: the exit status."""
+    return cli.run(parser, lambda args: run, argv)
 
 
 def check(args) -> None:
@@ -40,7 +95,7 @@ def check(args) -> None:
 
 
 def run(args) -> int:
-    """Run the benchmark for the parsed ``jaxusv bench`` arguments; print the table."""
+    """Run the benchmark for the parsed options; print the table."""
     check(args)
     changes = parse_assignments(args.changes)
     cfg = load_config(args.config, changes) if args.config else table2_config(changes)
@@ -56,7 +111,7 @@ def run(args) -> int:
     if cfg.simulation.integrator == "auto":  # what "auto" would pick in continuous mode is not the peers' kernel
         cfg = cfg.updated(FIXED_STEP)
     if cfg.integrator().name != "rk4":
-        raise ConfigError("simulation.integrator: jaxusv bench times the fixed-step RK4 kernel the peers share; "
+        raise ConfigError("simulation.integrator: the benchmark times the fixed-step RK4 kernel the peers share; "
                           "time the adaptive integrator with python -m benchmarks.converged", key="simulation.integrator")
     horizons = args.horizons
     t_final = args.t_final

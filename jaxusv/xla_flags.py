@@ -5,7 +5,7 @@ The command line calls :func:`apply` first thing; importing jaxusv does not (a l
 leaves the process's settings alone), so a notebook that wants the fast CPU rollout
 calls it before its first JAX computation.  A flag already named in ``XLA_FLAGS`` is
 left as the user set it.  Without it results are the same, rollouts slower
-(``jaxusv bench`` reports whether the step loop compiled with multi-output fusions).
+(``python -m benchmarks`` reports whether the step loop compiled with multi-output fusions).
 
 * ``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion``: without it XLA's
   CPU fusion duplicates shared subexpressions into every consumer, and the rollout's
@@ -67,6 +67,6 @@ def cores() -> int:
 
 def use_all_cores() -> None:
     """One XLA CPU device per core (unless ``XLA_FLAGS`` sets the count): the Monte
-    Carlo engine and ``jaxusv bench`` shard trajectories across devices.  Only takes
+    Carlo engine and ``python -m benchmarks`` shard trajectories across devices.  Only takes
     effect before JAX's first computation; the command line calls it first thing."""
     _add(DEVICE_COUNT, str(cores()))

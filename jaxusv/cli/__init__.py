@@ -31,7 +31,7 @@ EXIT_INPUT = 2
 def parser() -> argparse.ArgumentParser:
     """The ``jaxusv`` argument parser: the global options and one subparser per row of :data:`TABLE`."""
     ap = argparse.ArgumentParser(
-        prog="jaxusv", description="Simulate, Monte Carlo, tune and benchmark RC / NTTC region tracking of the "
+        prog="jaxusv", description="Simulate, Monte Carlo, tune and reproduce RC / NTTC region tracking of the "
                                    "CyberShip II model ship.")
     ap.add_argument("--version", action="version", version=f"jaxusv {__version__}")
     ap.add_argument("--traceback", action="store_true",
@@ -48,6 +48,14 @@ def handler(name: str):
 
 
 def main(argv=None) -> int:
+    """``jaxusv [--traceback] SUBCOMMAND ...`` (``argv``: default ``sys.argv[1:]``): the exit status."""
+    return run(parser, lambda args: handler(args.command), argv)
+
+
+def run(build_parser, handler_of, argv=None) -> int:
+    """Set up JAX for the command line, parse ``argv`` with ``build_parser()`` and run
+    ``handler_of(args)(args)``; bad input (:class:`ConfigError`, :class:`OutputError`) ends in
+    one line on stderr and :data:`EXIT_INPUT`.  ``python -m benchmarks`` runs through here too."""
     xla_flags.apply()  # the rollout's XLA CPU options, before JAX starts its backend
     xla_flags.use_all_cores()  # one CPU device per core, if JAX has not started yet
     jax.config.update("jax_enable_x64", True)  # float64 is the default precision
@@ -59,12 +67,12 @@ def main(argv=None) -> int:
         warnings.formatwarning = _warning_line
     try:
         use_compilation_cache()
-        args = parser().parse_args(argv)
-        run = handler(args.command)
+        args = build_parser().parse_args(argv)
+        command = handler_of(args)
         with warnings.catch_warnings():
             if not traceback:  # NumPy's empty-slice / NaN warnings are not the user's business
                 warnings.filterwarnings("ignore", category=RuntimeWarning)
-            return run(args)
+            return command(args)
     except (ConfigError, OutputError) as e:
         if traceback:  # the traceback instead of the one line; the exit status stays that of bad input
             tb.print_exc()
@@ -127,4 +135,4 @@ def _one_line(message: str, limit: int = 400) -> str:
     return message if len(message) <= limit else message[:limit] + f"... ({len(message)} characters)"
 
 
-__all__ = ["main", "parser", "handler", "TABLE", "EXIT_INPUT", "CACHE_ENV", "cache_dir", "use_compilation_cache"]
+__all__ = ["main", "run", "parser", "handler", "TABLE", "EXIT_INPUT", "CACHE_ENV", "cache_dir", "use_compilation_cache"]

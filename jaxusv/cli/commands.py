@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-from . import bench, convergence, montecarlo, plot, reproduce, simulate, sweeps, tune
+from . import convergence, montecarlo, plot, reproduce, simulate, sweeps, tune
 
 
 class Command(NamedTuple):
@@ -32,8 +32,6 @@ TABLE = (
             sweeps.add_arguments, sweeps.cmd_sweeps),
     Command("reproduce", "rerun the paper's Section 4: Figures 4-18, Table 2 with Monte Carlo, claims, "
             "sensitivity to the paper's gaps", reproduce.add_arguments, reproduce.cmd_reproduce),
-    Command("bench", "benchmark the batched JAX rollout against Numba / NumPy peers (Table 2 scenario; "
-            "harness in the repository's benchmarks/)", bench.add_arguments, bench.cmd_bench),
     Command("plot", "figures of a run directory: simulate, montecarlo or tune (PNG, PDF or SVG)",
             plot.add_arguments, plot.cmd_plot),
 )
