@@ -1,4 +1,4 @@
-"""The benchmark harness (`python -m benchmarks`, = `jaxusv bench` in a clone) in its
+"""The benchmark harness (`python -m benchmarks`, the repository's benchmarks/ folder) in its
 reduced CI form, and the physics of its CPU peers.
 
 The peers (benchmarks/numpy_peer.py, benchmarks/numba_peer.py) must do the same work
@@ -28,12 +28,15 @@ import numpy as np
 import pytest
 
 import jaxusv
-from benchmarks import forward, hlo, machine, numba_peer, numpy_peer, report
-from benchmarks import run as harness
 from jaxusv.model import waves as wv
-from jaxusv.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
+# The harness is the repository's benchmarks/ folder, not part of the installed package: found from the
+# repository root, put on the path here (and as the working directory of the subprocesses below).
+sys.path.insert(0, str(ROOT))
+from benchmarks import forward, hlo, machine, numba_peer, numpy_peer, report  # noqa: E402
+from benchmarks import run as harness  # noqa: E402
+from benchmarks.cli import main  # noqa: E402
 
 RTOL = 1e-9
 STATE_METRICS = ("final_eta", "final_delta_eta", "rms_tau", "max_abs_tau", "mean_potential")
@@ -95,11 +98,11 @@ def _jax_noise(cfg, n_steps):
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
-    """`jaxusv bench --quick --json FILE` run in this process (both peers when numba is installed)."""
+    """`python -m benchmarks --quick --json FILE` run in this process (both peers when numba is installed)."""
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["bench", "--quick", "--quiet", "--json", str(out)])
+        rc = main(["--quick", "--quiet", "--json", str(out)])
     assert rc == 0
     return json.loads(out.read_text()), buf.getvalue()
 
@@ -196,12 +199,20 @@ def test_numba_peer_without_numba():
     assert out.startswith("False") and "numba" in out
 
 
-def test_bench_outside_a_clone_says_where(tmp_path):
-    """The installed package has no harness: `jaxusv bench` elsewhere says in one line where it lives."""
-    proc = subprocess.run([sys.executable, "-m", "jaxusv", "bench", "--quick"], cwd=tmp_path, capture_output=True,
-                          text=True)
-    assert proc.returncode == 2 and proc.stdout == ""
-    assert len(proc.stderr.strip().splitlines()) == 1 and "benchmarks/" in proc.stderr
+@pytest.mark.parametrize("argv,culprit", [
+    (["--t-final", "nan"], "--t-final"),
+    (["--numba-threads", "0"], "--numba-threads"),
+    (["--batch", "0"], "--batch"),
+    (["--repeats", "0"], "--repeats"),
+    (["--horizons", "inf"], "--horizons"),
+    (["--quick", "--batch", "64"], "--quick sets --batch"),
+    (["--quick", "--t-final", "2"], "--quick sets --t-final"),
+])
+def test_options_are_refused_not_replaced(capsys, argv, culprit):
+    """Options the benchmark cannot honour: one line naming the option, exit status 2, before any work."""
+    code = main(argv)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("jaxusv: error: ") and culprit in lines[0], lines
 
 
 def test_workload_is_the_sweep_file():
@@ -339,8 +350,8 @@ def test_bench_times_the_fixed_step_kernel_only(tmp_path, capsys):
     one line naming the key, not silently replaced."""
     path = tmp_path / "adaptive.toml"
     path.write_text('[simulation]\nintegrator = "adaptive"\n')
-    for argv in (["bench", str(path), "--quick", "--quiet"],
-                 ["bench", "--quick", "--quiet", "--set", "simulation.integrator=adaptive"]):
+    for argv in ([str(path), "--quick", "--quiet"],
+                 ["--quick", "--quiet", "--set", "simulation.integrator=adaptive"]):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "simulation.integrator" in err and "benchmarks.converged" in err
@@ -393,10 +404,10 @@ def test_converged_peer_comparison_at_a_tiny_size():
 def test_lane_sweep_prints_steps_per_second_for_both_integrators(capsys):
     """python -m benchmarks --lane-sweep W ...: RK4 and the adaptive integrator at each width
     (the GPU-readiness sweep), here at a tiny size on the CPU."""
-    assert main(["bench", "--lane-sweep", "1", "2", "--lane-sweep-t-final", "0.05", "--repeats", "1", "--quiet"]) == 0
+    assert main(["--lane-sweep", "1", "2", "--lane-sweep-t-final", "0.05", "--repeats", "1", "--quiet"]) == 0
     out = capsys.readouterr().out
     rows = [line.split() for line in out.splitlines() if line.split()[:1] in (["rk4"], ["adaptive"])]
     assert [(r[0], r[1]) for r in rows] == [("rk4", "1"), ("rk4", "2"), ("adaptive", "1"), ("adaptive", "2")]
     assert all(float(r[4]) > 0 for r in rows)  # steps/s
     assert all(r[5] == "-" for r in rows[:2]) and all(float(r[5]) > 0 for r in rows[2:])  # attempts/s
-    assert main(["bench", "--lane-sweep", "0"]) == 2
+    assert main(["--lane-sweep", "0"]) == 2

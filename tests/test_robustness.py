@@ -321,13 +321,6 @@ def test_command_line_keeps_compiled_kernels_between_runs(tmp_path):
 
 
 @pytest.mark.parametrize("argv,culprit", [
-    (["bench", "--t-final", "nan"], "--t-final"),
-    (["bench", "--numba-threads", "0"], "--numba-threads"),
-    (["bench", "--batch", "0"], "--batch"),
-    (["bench", "--repeats", "0"], "--repeats"),
-    (["bench", "--horizons", "inf"], "--horizons"),
-    (["bench", "--quick", "--batch", "64"], "--quick sets --batch"),
-    (["bench", "--quick", "--t-final", "2"], "--quick sets --t-final"),
     (["convergence", WAVES, "--levels", "0"], "--levels"),
     (["convergence", WAVES, "--levels", "100"], "--levels"),
     (["convergence", WAVES, "--dt", "-1"], "--dt"),
