@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib
 import math
 import os
 import re
@@ -15,9 +14,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, Mapping, Optional, Union
-
 
 from . import examples
 from .model import stability
@@ -143,28 +140,21 @@ SECTIONS: dict[str, type] = {
     "simulation": Simulation, "vessel": Vessel, "initial": Initial, "trajectory": Trajectory,
     "region": Region, "controller": Controller, "actuator": Actuator, "waves": Waves,
 }
-#: Sections owned by the application packages (validated there): name -> (module, class).
-#: A caller hands its own with ``sections=``; without it, a name of this table is imported the
-#: first time a config has that section.
-OWNED_SECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType({
-    "montecarlo": ("jaxusv.montecarlo.section", "MonteCarlo"),
-    "tuning": ("jaxusv.tuning.section", "Tuning"),
-})
-
-
-def owned_section(name: str) -> Optional[type]:
-    """The section class of :data:`OWNED_SECTIONS` called ``name`` (None for another name)."""
-    if name not in OWNED_SECTIONS:
-        return None
-    module, attribute = OWNED_SECTIONS[name]
-    return getattr(importlib.import_module(module), attribute)
+#: Sections a config file may hold that an application package owns: ``[montecarlo]``
+#: (:mod:`jaxusv.montecarlo`) and ``[tuning]`` (:mod:`jaxusv.tuning`).  This module imports
+#: neither: the owner hands its section class with ``sections=`` (name -> dataclass), and the
+#: table is parsed and checked with the rest of the config.  A config loaded without that class
+#: keeps the table unparsed (:attr:`Config.pending`); the owner parses and checks it with
+#: :meth:`Config.with_sections` before it uses it (``jaxusv.montecarlo.run``,
+#: ``jaxusv.tuning.run``), and the command line hands every section at load.
+APPLICATION_SECTIONS = ("montecarlo", "tuning")
 
 
 def parse_section(name: str, cls: type, raw: Any):
     """Validate one section's table into its dataclass (no cross-field checks)."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"[{name}]: expected a table, got {show(raw)}", key=f"[{name}]")
-    if hasattr(cls, "from_table"):  # sections with their own layout (e.g. [montecarlo])
+    if hasattr(cls, "from_table"):  # sections with their own layout (e.g. [tuning]: free and bounds)
         return cls.from_table(name, raw)
     hints = typing.get_type_hints(cls)
     fields = {key_name(f): f for f in dataclasses.fields(cls) if f.name not in ("overrides", "params")}
@@ -173,6 +163,9 @@ def parse_section(name: str, cls: type, raw: Any):
         where = f"{name}.{key}"
         if key in fields:
             f = fields[key]
+            if "parse" in f.metadata:  # a structured value (e.g. montecarlo.spread): the field's own parser
+                values[f.name] = f.metadata["parse"](where, value)
+                continue
             hint = hints[f.name]
             if typing.get_origin(hint) is Union:
                 hint = next(a for a in typing.get_args(hint) if a is not type(None))
@@ -214,34 +207,56 @@ class Config:
     controller: Controller = field(default_factory=Controller)
     actuator: Actuator = field(default_factory=Actuator)
     waves: Waves = field(default_factory=Waves)
-    extra: Mapping[str, Any] = field(default_factory=dict)  # e.g. [montecarlo], [tuning]
+    extra: Mapping[str, Any] = field(default_factory=dict)  # the parsed application sections, e.g. [montecarlo]
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
-    #: the section classes handed to :meth:`from_dict` (None: :data:`OWNED_SECTIONS`), kept for :meth:`updated`
+    #: the section classes handed to :meth:`from_dict` (name -> dataclass), kept for :meth:`updated`
     sections: Optional[Mapping[str, type]] = field(default=None, compare=False, repr=False)
 
     # -- construction -----------------------------------------------------------
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], sections: Optional[Mapping[str, type]] = None) -> "Config":
-        """Validate ``raw`` (section name -> table); ``sections`` (name -> dataclass) are the sections
-        other packages own, parsed into :attr:`extra`; None means :data:`OWNED_SECTIONS`."""
+        """Validate ``raw`` (section name -> table).  ``sections`` (name -> dataclass) are the
+        sections other packages own, parsed into :attr:`extra`; a table of
+        :data:`APPLICATION_SECTIONS` whose class is not handed stays unparsed (:attr:`pending`).
+        Any other section name is refused."""
         if not isinstance(raw, Mapping):
             raise ConfigError("config: expected a table of sections", key="config")
+        sections = sections or {}
         parsed, extra = {}, {}
         for name, table in raw.items():
             if name in SECTIONS:
                 parsed[name] = parse_section(name, SECTIONS[name], table)
-            elif (owned := owned_section(name) if sections is None else sections.get(name)) is not None:
-                extra[name] = parse_section(name, owned, table)
+            elif name in sections:
+                extra[name] = parse_section(name, sections[name], table)
+            elif name in APPLICATION_SECTIONS:
+                if not isinstance(table, Mapping):
+                    raise ConfigError(f"[{name}]: expected a table, got {show(table)}", key=f"[{name}]")
             else:
-                allowed = ", ".join(list(SECTIONS) + list(OWNED_SECTIONS if sections is None else sections))
-                raise ConfigError(f"[{name}]: unknown section; allowed sections: {allowed}", key=f"[{name}]")
-        cfg = cls(**parsed, extra=extra, raw=copy.deepcopy(dict(raw)), sections=sections)
+                known = list(SECTIONS) + list(sections) + [n for n in APPLICATION_SECTIONS if n not in sections]
+                raise ConfigError(f"[{name}]: unknown section; allowed sections: {', '.join(known)}", key=f"[{name}]")
+        cfg = cls(**parsed, extra=extra, raw=copy.deepcopy(dict(raw)), sections=dict(sections) or None)
         cfg.check()
         return cfg
 
     def updated(self, changes: Mapping[str, Any]) -> "Config":
         """A new, re-validated Config with ``{"section.key": value}`` changes applied."""
         return Config.from_dict(apply_changes(self.raw, plain(dict(changes or {}))), self.sections)
+
+    @property
+    def pending(self) -> tuple:
+        """The names of the application sections this config holds unparsed (no class was handed)."""
+        return tuple(name for name in self.raw if name in APPLICATION_SECTIONS and name not in self.extra)
+
+    def with_sections(self, sections: Mapping[str, type]) -> "Config":
+        """This config with its pending tables of ``sections`` (name -> dataclass) parsed and the
+        whole config checked again; itself when none of them is pending."""
+        todo = {name: cls for name, cls in sections.items() if name in self.pending}
+        if not todo:
+            return self
+        extra = {**self.extra, **{name: parse_section(name, cls, self.raw[name]) for name, cls in todo.items()}}
+        cfg = dataclasses.replace(self, extra=extra, sections={**(self.sections or {}), **todo})
+        cfg.check()
+        return cfg
 
     # -- cross-field feasibility -----------------------------------------------
     def check(self) -> None:
@@ -344,6 +359,8 @@ class Config:
             if name == "controller":
                 d["ks"] = list(sec.ks_resolved(self.region))
             out[name] = d
+        for name in self.pending:  # as written: no class parsed it
+            out[name] = copy.deepcopy(dict(self.raw[name]))
         for name, sec in self.extra.items():
             if hasattr(sec, "to_dict"):
                 out[name] = sec.to_dict()
@@ -393,7 +410,9 @@ def parse_assignments(items) -> dict:
 def load_config(source: Union[str, Path, Mapping, None] = None, changes: Optional[Mapping[str, Any]] = None,
                 sections: Optional[Mapping[str, type]] = None) -> Config:
     """Read a TOML file (or take a dict; ``None`` = all defaults) and apply ``changes``;
-    ``sections`` as in :meth:`Config.from_dict`."""
+    ``sections`` (name -> dataclass, e.g. ``jaxusv.montecarlo.SECTIONS``) as in
+    :meth:`Config.from_dict`: without it a ``[montecarlo]`` or ``[tuning]`` table is kept as
+    written and checked by the package that runs it."""
     if source is None:
         raw = {}
     elif isinstance(source, Mapping):

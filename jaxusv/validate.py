@@ -2,7 +2,7 @@
 
 :class:`ConfigError` is a configuration problem phrased as one line that names the key;
 :func:`check_number` / :func:`check_value` check one value against its field's metadata
-(``len``, ``choices``, ``positive``, ``nonnegative``, ``maximum``).  Cross-field checks live
+(``len``, ``choices``, ``positive``, ``nonnegative``, ``minimum``, ``maximum``).  Cross-field checks live
 in :meth:`jaxusv.config.Config.check`.
 
 Integers end up in fixed-width machine integers (JAX loop counters and index arrays are
@@ -57,6 +57,7 @@ def plain(x: Any) -> Any:
 
 
 def check_number(where: str, value: Any, kind: type, meta: Mapping) -> Any:
+    given = value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{where}: expected a number, got {show(value)}", key=where)
     if kind is int:
@@ -80,6 +81,8 @@ def check_number(where: str, value: Any, kind: type, meta: Mapping) -> Any:
         raise ConfigError(f"{where}: must be >= 0, got {value!r}", key=where)
     if "maximum" in meta and not value <= meta["maximum"]:
         raise ConfigError(f"{where}: must be <= {meta['maximum']}, got {show(value)}", key=where)
+    if "minimum" in meta and not value >= meta["minimum"]:
+        raise ConfigError(f"{where}: must be >= {meta['minimum']}, got {given!r}", key=where)
     return value
 
 

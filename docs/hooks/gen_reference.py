@@ -1,9 +1,9 @@
 """The configuration and command-line references, generated from the code.
 
 :func:`config_entries` walks the config dataclasses (``jaxusv.config.SECTIONS`` and the
-``[montecarlo]`` and ``[tuning]`` sections) and reads each field's type, default and
+application sections, ``jaxusv.sections.SECTIONS``) and reads each field's type, default and
 metadata: ``help`` (the meaning), ``choices``, ``len``, ``positive``, ``nonnegative``,
-``maximum``.  :func:`cli_markdown` walks the argparse parser of ``jaxusv`` and its
+``minimum``, ``maximum``.  :func:`cli_markdown` walks the argparse parser of ``jaxusv`` and its
 subparsers.  Both run at every ``mkdocs build`` (``docs/hooks/generated.py``), and
 ``tests/test_docs.py`` compares the entries with the keys the config parser accepts.
 """
@@ -28,11 +28,9 @@ class Entry(NamedTuple):
 
 def sections() -> dict[str, type]:
     """Section name -> dataclass, for every section a config file may hold."""
-    from jaxusv import config
-    from jaxusv.montecarlo.section import MonteCarlo
-    from jaxusv.tuning.section import Tuning
+    from jaxusv import config, sections
 
-    return {**config.SECTIONS, "montecarlo": MonteCarlo, "tuning": Tuning}
+    return {**config.SECTIONS, **sections.SECTIONS}
 
 
 def toml(value) -> str:
@@ -86,6 +84,8 @@ def _allowed(meta) -> str:
         parts.append("> 0" + (" each" if "len" in meta else ""))
     if meta.get("nonnegative"):
         parts.append("≥ 0" + (" each" if "len" in meta else ""))
+    if "minimum" in meta:
+        parts.append(f"≥ {meta['minimum']}")
     if "maximum" in meta:
         m = meta["maximum"]
         parts.append("≤ 2⁶³ − 1" if m == 2**63 - 1 else f"≤ {m}")

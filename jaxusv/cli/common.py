@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import load_config, parse_assignments
+from ..config import parse_assignments
+from ..sections import load_config
 
 
 def add_config_arguments(p: argparse.ArgumentParser, out: bool = True) -> None:
@@ -18,5 +19,5 @@ def add_config_arguments(p: argparse.ArgumentParser, out: bool = True) -> None:
 
 
 def load(args):
-    """The config of the parsed arguments: CONFIG with the ``--set`` changes."""
+    """The config of the parsed arguments: CONFIG with the ``--set`` changes, every section checked."""
     return load_config(args.config, parse_assignments(args.changes))

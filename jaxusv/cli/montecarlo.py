@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 from .. import montecarlo as mc
-from ..config import ConfigError, load_config, parse_assignments
+from ..config import ConfigError, parse_assignments
+from ..sections import SECTIONS, load_config
 from ..montecarlo import distributed
 
 
@@ -56,7 +57,7 @@ def cmd_montecarlo(args) -> int:
     if args.config is not None:
         cfg = load_config(args.config, changes)
     elif args.resume:
-        cfg = mc.config_from_manifest(out)
+        cfg = mc.config_from_manifest(out).with_sections(SECTIONS)
         if changes:
             cfg = cfg.updated(changes)
     else:

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import tuning as tu
-from ..config import ConfigError, load_config, parse_assignments
+from ..config import ConfigError, parse_assignments
+from ..sections import load_config
 from ..tuning.checkpoint import recorded_config
 
 

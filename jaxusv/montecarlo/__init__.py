@@ -24,14 +24,16 @@ the number of devices or processes (see docs/development/architecture.md, "lane 
 from __future__ import annotations
 
 from .engine import Engine, Tables, compiled, compute, kernel, tables, trajectory_inputs
+from .keys import GAIN_KEYS, PERTURBATION_STREAM, MonteCarloKeys, level_label
 from .plan import (MAX_TRAJECTORIES, NORMAL_CHECK_SIGMAS, GainSet, Job, LawPlan, Plan, fingerprint, gain_sets,
                    make_plan)
 from .result import AXES, FLAGS, MonteCarloResult, load, summarise
 from .runner import run
-from .section import GAIN_KEYS, PERTURBATION_STREAM, MonteCarlo, level_label
+from .section import SECTIONS, MonteCarlo
 from .store import CHUNKS, MANIFEST, config_from_manifest, merge, missing, prepare, read_manifest
 
-__all__ = ["run", "load", "make_plan", "MonteCarlo", "MonteCarloResult", "Plan", "LawPlan", "GainSet", "Job",
+__all__ = ["run", "load", "make_plan", "MonteCarlo", "MonteCarloKeys", "SECTIONS", "MonteCarloResult", "Plan", "LawPlan",
+           "GainSet", "Job",
            "Engine", "Tables", "tables", "trajectory_inputs", "kernel", "compiled", "compute", "gain_sets",
            "fingerprint", "prepare", "missing", "merge", "summarise", "read_manifest", "config_from_manifest",
            "level_label", "AXES", "FLAGS", "GAIN_KEYS", "PERTURBATION_STREAM", "MAX_TRAJECTORIES",

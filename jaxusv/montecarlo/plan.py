@@ -12,6 +12,7 @@ from typing import Callable, Mapping, NamedTuple, Optional
 
 import numpy as np
 
+from .. import __version__
 from ..config import BUILTIN_LAWS, Config, ConfigError, Controller, parse_section
 from ..model import law as lw
 from ..model import stability
@@ -22,7 +23,7 @@ from ..sim.scenario import gains as scenario_gains
 from ..sim.scenario import params as scenario_params
 from ..sim.scenario import resolve_law
 from ..sim.scenario import settings as scenario_settings
-from .section import GAIN_KEYS, MonteCarlo
+from .keys import GAIN_KEYS, MonteCarloKeys
 
 #: Normal draws are bounded at this many standard deviations for the stability check.
 NORMAL_CHECK_SIGMAS = 4.0
@@ -84,7 +85,7 @@ class Job(NamedTuple):
 @dataclass
 class Plan:
     cfg: Config
-    mc: MonteCarlo
+    mc: MonteCarloKeys
     seed: int
     spreads: np.ndarray  # (L, 23)
     laws: list           # [LawPlan]
@@ -144,7 +145,7 @@ def with_gains(base: Config, overrides: Mapping, where: Mapping) -> Config:
     return cfg
 
 
-def _entries(mc: MonteCarlo) -> list:
+def _entries(mc: MonteCarloKeys) -> list:
     """(source, {key: value}, {key: where the user wrote it}) of every gain set."""
     entries = []
     for i, table in enumerate(mc.gains):
@@ -157,7 +158,7 @@ def _entries(mc: MonteCarlo) -> list:
     return entries or [("controller", {}, {})]
 
 
-def gain_sets(mc: MonteCarlo, base: Config) -> list:
+def gain_sets(mc: MonteCarloKeys, base: Config) -> list:
     """Every gain set of a built-in law (or a law_fn), validated as a full config would be
     (ConfigError names the montecarlo key)."""
     out = []
@@ -174,7 +175,7 @@ def gain_sets(mc: MonteCarlo, base: Config) -> list:
     return out
 
 
-def user_gain_sets(mc: MonteCarlo, law: Law) -> list:
+def user_gain_sets(mc: MonteCarloKeys, law: Law) -> list:
     """Every gain set of a user law: its keys are the law's param names, each value checked
     against the default's shape (ConfigError names the montecarlo key)."""
     out = []
@@ -197,7 +198,7 @@ def user_gain_sets(mc: MonteCarlo, law: Law) -> list:
     return out
 
 
-def _check_stability(mc: MonteCarlo, base: Config, sets: list, spreads: np.ndarray) -> None:
+def _check_stability(mc: MonteCarloKeys, base: Config, sets: list, spreads: np.ndarray) -> None:
     """R12/R13 for the lightest perturbed vessel of every level and gain set."""
     k = 1.0 if mc.distribution == "uniform" else NORMAL_CHECK_SIGMAS
     dt, ctl = base.simulation.dt, base.controller
@@ -226,8 +227,6 @@ def _check_stability(mc: MonteCarlo, base: Config, sets: list, spreads: np.ndarr
 def fingerprint(cfg: Config, chunk_size: int, law: Optional[Law] = None) -> str:
     """The identity of a run's results; a user law enters by :func:`jaxusv.model.law.fingerprint`
     (name, origin, code, params, state), so resuming it without the law, or with another, is refused."""
-    from .. import __version__
-
     run = {"config": cfg.to_dict(), "chunk_size": chunk_size, "version": __version__}
     if law is not None:
         run["law"] = lw.fingerprint(law)
@@ -235,7 +234,7 @@ def fingerprint(cfg: Config, chunk_size: int, law: Optional[Law] = None) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _user_laws(mc: MonteCarlo, sets: list, law: Law, given: str) -> list:
+def _user_laws(mc: MonteCarloKeys, sets: list, law: Law, given: str) -> list:
     """The one law of a run with a user law: its name; config keys naming laws are refused."""
     if mc.laws is not None:
         raise ConfigError(f"montecarlo.laws: {list(mc.laws)} cannot be run with {given} (the user law {law.name!r} "
@@ -247,12 +246,13 @@ def _user_laws(mc: MonteCarlo, sets: list, law: Law, given: str) -> list:
     return [law.name]
 
 
-def make_plan(cfg: Config, mc: Optional[MonteCarlo] = None, law_fn: Optional[Callable] = None,
+def make_plan(cfg: Config, mc: Optional[MonteCarloKeys] = None, law_fn: Optional[Callable] = None,
               law: Optional[Law] = None) -> Plan:
     """Validate and lay out a Monte Carlo run (no computation).  ``law``: a :class:`jaxusv.Law` run
     in place of ``controller.law`` (its params are the gain-set keys); ``law_fn``: the older form of
     a user law, run under the name "user" (gain-set keys: the config's gains)."""
-    mc = mc if mc is not None else cfg.extra.get("montecarlo", MonteCarlo())
+    cfg = cfg.with_sections({"montecarlo": MonteCarloKeys})  # a table loaded unparsed: parsed here, checked below
+    mc = mc if mc is not None else cfg.extra.get("montecarlo", MonteCarloKeys())
     base = _base_config(cfg)
     user = None
     if law is not None or law_fn is not None or base.controller.law not in BUILTIN_LAWS:

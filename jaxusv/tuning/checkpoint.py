@@ -19,6 +19,7 @@ from .. import io
 from ..config import Config, ConfigError, load_config
 from ..model.control import Gains
 from ..model.law import fingerprint as law_fingerprint
+from .section import SECTIONS
 from .space import coordinates_like, free_names, leaf
 
 FORMAT = 2
@@ -78,7 +79,7 @@ def check_run_config(out, cfg: Config) -> None:
     (``tuning.`` RESUMABLE keys may change), checkpoint or not."""
     path = Path(out) / "config.json"
     try:
-        recorded = load_config(recorded_config(out))
+        recorded = load_config(recorded_config(out), sections=SECTIONS)
     except ConfigError as e:
         raise ConfigError(f"--resume: {path} is not a valid config ({e})") from None
     if fingerprint(recorded) != fingerprint(cfg):

@@ -33,14 +33,8 @@ from ..sim.rollout import Params, Settings, checkpoint_for
 from .objective import Problem, Terms, Weights, grid_terms, masked_mean, trajectory_cost
 from .samples import Samples
 from .section import MODES
+from .rollouts import FORWARD_MAX, pathwise_mode  # noqa: F401 (FORWARD_MAX: part of this module's interface)
 from .space import flat, stack, to_host, unflat
-
-#: ``auto`` differentiates in forward mode up to this many free coordinates, in reverse mode above.
-FORWARD_MAX = 4
-
-
-def pathwise_mode(n: int) -> str:
-    return "forward" if n <= FORWARD_MAX else "reverse"
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "mode"))

@@ -13,7 +13,6 @@ gains), but a constraint of the loop (``tuning.region_keeping``).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Optional
@@ -27,11 +26,13 @@ from ..model.control import Gains
 from ..model.law import Law, LawError
 from ..sim.batch import batch_axes, batched_rollout
 from ..sim.rollout import Params, Settings, rollout
-from ..sim.scenario import params, resolve_law, settings
+from ..sim.scenario import params, resolve_law
 from .barrier import Barrier, eps_barrier
+from .rollouts import tuning_settings
 from .samples import Samples, samples
-from .section import TUNABLE, Tuning, section
+from .section import SECTIONS, TUNABLE, Tuning, section
 from .space import Space, free_names, law_space, space, with_gains
+from .work import check_work
 
 
 class Weights(NamedTuple):
@@ -110,20 +111,6 @@ class Problem:
         return self.space.n
 
 
-def sqrt_block(n_steps: int) -> int:
-    """Checkpoint block length ~ sqrt(N) (the remainder < block runs without checkpointing)."""
-    return max(1, int(round(math.sqrt(n_steps))))
-
-
-def tuning_settings(cfg: Config, horizon: float, wave_hold: int = 1, record: bool = False,
-                    block: Optional[int] = None, law=None) -> Settings:
-    """Settings of a tuning rollout of ``horizon`` s (``law``: a :class:`jaxusv.Law`, default the config's)."""
-    s = settings(cfg, record=record, wave_hold=wave_hold, law=law)
-    n = int(round(horizon / cfg.simulation.dt))
-    block = block if block is not None else sqrt_block(n)
-    return dataclasses.replace(s, n_steps=n, block_steps=block, record_every=s.record_every if record else block)
-
-
 def resolve(cfg: Config, law=None):
     """The law a tuning run of ``cfg`` tunes (:func:`jaxusv.laws.for_config`): ``law`` (a Python
     :class:`jaxusv.Law`), else ``controller.law``; a bad one is one line (ConfigError)."""
@@ -142,8 +129,7 @@ def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1, law=No
     """The tuning problem of ``cfg`` ([tuning] ``tc``, default the config's) for its ``controller.law``
     or the Python :class:`jaxusv.Law` ``law``.  The built-in laws tune [controller] gains in the
     model-derived box (R7, R12/R13, the barrier); a user law its named params (:func:`.space.law_space`)."""
-    from .work import check_work
-
+    cfg = cfg.with_sections(SECTIONS)  # a [tuning] table loaded unparsed: parsed and checked here
     tc = tc if tc is not None else section(cfg)
     the_law = resolve(cfg, law)
     horizon = tc.horizon if tc.horizon is not None else cfg.simulation.t_final

@@ -37,7 +37,7 @@ from .loop import TuningStopped, optimise
 from .objective import Problem, problem, resolve, tuning_settings
 from .outputs import gains_fragment, toml_text, tuned_config, write_text
 from .samples import HELD_OUT_OFFSET, samples
-from .section import section
+from .section import SECTIONS, section
 from .space import as_lists, gains_dict, with_gains
 
 
@@ -143,7 +143,8 @@ def run(config, law=None, out=None, *, resume: bool = False, force: bool = False
     gains) on a non-finite loss or gradient or a diverged trajectory."""
     from . import plots as tp  # Matplotlib, needed only where figures are written
 
-    cfg = config if isinstance(config, Config) else config_mod.load_config(config)
+    cfg = config if isinstance(config, Config) else config_mod.load_config(config, sections=SECTIONS)
+    cfg = cfg.with_sections(SECTIONS)  # a [tuning] table loaded unparsed: parsed and checked here
     tc = section(cfg)  # a missing [tuning] section is its defaults, checked like a written one
     if resume and out is None:
         raise ConfigError("tuning.run: resume=True needs out, the run directory to continue")

@@ -30,7 +30,7 @@ from jax.flatten_util import ravel_pytree
 from ..config import Config, ConfigError
 from ..model import stability
 from ..model.control import Gains
-from .section import Tuning
+from .keys import TuningKeys
 
 #: K_s stays within [K_s,min, KS_MAX_FACTOR * K_s,min]: keeps exp(K_s3 |delta_psi|) finite for |delta_psi| <= pi.
 KS_MAX_FACTOR = 10.0
@@ -150,7 +150,7 @@ def beta_bound(cfg: Config, spread: float) -> np.ndarray:
     return stability.beta_bound(m_ii, cfg.simulation.dt, cfg.controller.period if sampled else None)
 
 
-def initial_gains(cfg: Config, tc: Tuning) -> dict:
+def initial_gains(cfg: Config, tc: TuningKeys) -> dict:
     """{"beta": (3,), "eps": float, "ks": (3,)}: [tuning] initial values, else the config's."""
     ctl = cfg.controller
     return {"beta": np.asarray(tc.beta if tc.beta is not None else ctl.beta, np.float64),
@@ -158,7 +158,7 @@ def initial_gains(cfg: Config, tc: Tuning) -> dict:
             "ks": np.asarray(tc.ks if tc.ks is not None else ctl.ks_resolved(cfg.region), np.float64)}
 
 
-def _where(tc: Tuning, name: str) -> str:
+def _where(tc: TuningKeys, name: str) -> str:
     return f"tuning.{name}" if getattr(tc, name) is not None else f"controller.{name}"
 
 
@@ -185,7 +185,7 @@ def _ks(tc, v, ks_min, span):
     return ks_min, z, np.zeros(3), np.minimum(math.log(KS_MAX_FACTOR), z + span)
 
 
-def space(cfg: Config, tc: Tuning, eps_max: float = math.inf) -> Space:
+def space(cfg: Config, tc: TuningKeys, eps_max: float = math.inf) -> Space:
     """The box of ``tc.free`` around the initial gains.  ``eps_max``: the upper bound on eps
     (``barrier_margin`` x :func:`jaxusv.tuning.barrier.eps_barrier`); an initial eps above it
     starts on it (the caller says so)."""
@@ -211,7 +211,7 @@ def space(cfg: Config, tc: Tuning, eps_max: float = math.inf) -> Space:
     return Space(pick(0), z0, pick(2), pick(3), np.asarray(b, np.float64), ks_min, float(eps_max), z_config)
 
 
-def _box(tc: Tuning, name: str, shape) -> tuple:
+def _box(tc: TuningKeys, name: str, shape) -> tuple:
     """[tuning.bounds] of ``name`` as two arrays of ``shape`` (None: no bounds given)."""
     b = tc.bound(name)
     if b is None:
@@ -223,7 +223,7 @@ def _box(tc: Tuning, name: str, shape) -> tuple:
                           f"(the param's shape {tuple(shape)}), got {list(b)}", key=f"tuning.bounds.{name}") from None
 
 
-def _boxed(tc: Tuning, name: str, anchor, z0, lo, hi, linear: bool = False) -> tuple:
+def _boxed(tc: TuningKeys, name: str, anchor, z0, lo, hi, linear: bool = False) -> tuple:
     """(anchor, z0, lo, hi) with the box intersected with [tuning.bounds] (in the param's units)."""
     box = _box(tc, name, np.shape(anchor))
     if box is None:
@@ -239,7 +239,7 @@ def _boxed(tc: Tuning, name: str, anchor, z0, lo, hi, linear: bool = False) -> t
     return anchor, z0, np.maximum(lo, b_lo), np.minimum(hi, b_hi)
 
 
-def law_space(law_name: str, params, tc: Tuning) -> Space:
+def law_space(law_name: str, params, tc: TuningKeys) -> Space:
     """The box of ``tc.free`` for a user law's ``params`` (a dict or NamedTuple of arrays): an entry
     whose elements are all > 0 tunes in log coordinates, g = g0 exp(z), within a factor ``GAIN_SPAN``
     of its initial value; any other entry linearly, g = g0 + z (z in the param's units, unbounded);

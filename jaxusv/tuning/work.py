@@ -27,9 +27,8 @@ import numpy as np
 from ..config import Config, ConfigError, Simulation
 from ..sim.rollout import carry_bytes, checkpoint_for
 from ..sim.scenario import MEMORY_FRACTION, physical_memory
-from .estimators import pathwise_mode
-from .objective import tuning_settings
-from .section import Tuning
+from .keys import TuningKeys
+from .rollouts import pathwise_mode, tuning_settings
 from .space import initial_gains
 
 class Work(NamedTuple):
@@ -55,7 +54,7 @@ def _steps(T: float, dt: float) -> int:
     return int(round(T / dt))
 
 
-def estimate(cfg: Config, tc: Tuning, n: Optional[int] = None, law=None) -> Work:
+def estimate(cfg: Config, tc: TuningKeys, n: Optional[int] = None, law=None) -> Work:
     """The :class:`Work` of ``jaxusv tune`` on ``cfg`` with [tuning] ``tc`` (no tracing of the rollout);
     ``n``: the coordinates (default: the built-in law's free gains), ``law``: a user law."""
     sim = cfg.simulation
@@ -91,9 +90,9 @@ def _reverse_bytes(cfg: Config, N: int, B: int, law=None) -> int:
     return B * stored * _carry_bytes(s)
 
 
-def _culprit(cfg: Config, tc: Tuning, term: str) -> str:
+def _culprit(cfg: Config, tc: TuningKeys, term: str) -> str:
     """The key behind ``term`` ("training" or "held_out") whose value is furthest above its default."""
-    default = Tuning()
+    default = TuningKeys()
     t_default = Simulation.t_final
     horizon = "tuning.horizon" if tc.horizon is not None else "simulation.t_final"
     eval_horizon = "tuning.eval_horizon" if tc.eval_horizon is not None else "simulation.t_final"
@@ -108,16 +107,16 @@ def _culprit(cfg: Config, tc: Tuning, term: str) -> str:
     return max(ratios, key=ratios.get)
 
 
-def check_work(cfg: Config, tc: Tuning, n: Optional[int] = None, law=None) -> Work:
+def check_work(cfg: Config, tc: TuningKeys, n: Optional[int] = None, law=None) -> Work:
     """Refuse, before anything compiles, a run that cannot finish (above ``tuning.max_steps``) or whose
     reverse pass cannot fit in memory; returns the estimate (``n``, ``law``: see :func:`estimate`)."""
     w = estimate(cfg, tc, n, law)
     if w.total > tc.max_steps:
         term = "held_out" if w.held_out > w.training + w.search else "training"
-        key = "tuning.max_steps" if w.total <= Tuning.max_steps else _culprit(cfg, tc, term)
+        key = "tuning.max_steps" if w.total <= TuningKeys.max_steps else _culprit(cfg, tc, term)
         if key == "tuning.max_steps":  # the run is no larger than the default bound allows: the bound is the culprit
             raise ConfigError(f"tuning.max_steps: this tuning run needs {w.describe()}; more than tuning.max_steps = "
-                              f"{tc.max_steps:.3g}: raise tuning.max_steps (default {Tuning.max_steps:.3g}) or "
+                              f"{tc.max_steps:.3g}: raise tuning.max_steps (default {TuningKeys.max_steps:.3g}) or "
                               f"shorten the run", key=key)
         raise ConfigError(f"{key}: this tuning run needs {w.describe()}; more than tuning.max_steps = "
                           f"{tc.max_steps:.3g}: shorten it (or raise tuning.max_steps)", key=key)
@@ -125,7 +124,7 @@ def check_work(cfg: Config, tc: Tuning, n: Optional[int] = None, law=None) -> Wo
     if ram and w.reverse_bytes > MEMORY_FRACTION * ram:
         ratios = {"tuning.horizon" if tc.horizon is not None else "simulation.t_final":
                   w.training_steps * cfg.simulation.dt / Simulation.t_final,
-                  "tuning.seeds_per_iteration": tc.seeds_per_iteration / Tuning.seeds_per_iteration}
+                  "tuning.seeds_per_iteration": tc.seeds_per_iteration / TuningKeys.seeds_per_iteration}
         key = max(ratios, key=ratios.get)
         raise ConfigError(f"{key}: the reverse pass of {tc.seeds_per_iteration} trajectories x "
                           f"{w.training_steps:,} steps needs ~{w.reverse_bytes / 2**30:.3g} GiB, more than half of "
