@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from jaxusv import ConfigError, load_config
+from jaxusv import ConfigError
+from jaxusv.sections import load_config  # every section checked at load
 
 ROOT = Path(__file__).resolve().parents[1]
 HOOKS = ROOT / "docs" / "hooks"

@@ -25,7 +25,8 @@ import pytest
 from jaxusv import montecarlo as mc
 from jaxusv.model import vessel as vs
 from jaxusv.cli import main
-from jaxusv.config import ConfigError, load_config
+from jaxusv.config import ConfigError
+from jaxusv.sections import load_config  # every section checked at load
 from jaxusv.io import OutputError
 from jaxusv.montecarlo.result import group_stats
 from jaxusv.sim.metrics import Metrics

@@ -26,7 +26,8 @@ import pytest
 
 import jaxusv
 from jaxusv import cli, io
-from jaxusv.config import SECTIONS, ConfigError, load_config
+from jaxusv.config import SECTIONS, ConfigError
+from jaxusv.sections import load_config  # every section checked at load
 
 from conftest import SHORT, SWEEPS
 

@@ -13,7 +13,8 @@ import scipy.stats
 
 from jaxusv import cli, montecarlo
 from jaxusv import tuning as tu
-from jaxusv.config import ConfigError, load_config
+from jaxusv.config import ConfigError
+from jaxusv.sections import load_config  # every section checked at load
 
 from conftest import SWEEPS
 
