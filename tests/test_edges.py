@@ -30,3 +30,31 @@ def test_the_config_layer_loads_no_application_package(statement):
 def test_the_installed_package_never_imports_the_benchmark_harness():
     statement = "import jaxusv, jaxusv.cli, jaxusv.montecarlo, jaxusv.tuning, jaxusv.paper, jaxusv.plots"
     assert loaded(statement, ("benchmarks",)) == []
+
+
+def test_an_application_section_loaded_without_its_class_is_checked_by_its_package():
+    """jaxusv.load_config keeps [montecarlo] / [tuning] as written; the package that runs them checks them,
+    with the message a load with every section gives."""
+    import jaxusv
+    from jaxusv import ConfigError, montecarlo, sections, tuning
+
+    raw = {"simulation": {"t_final": 1.0}, "montecarlo": {"seeds": 0}, "tuning": {"bogus": 1}}
+    cfg = jaxusv.load_config(raw)
+    assert cfg.pending == ("montecarlo", "tuning") and cfg.extra == {}
+    for check, culprit in ((montecarlo.make_plan, "montecarlo.seeds: must be >= 1"),
+                           (tuning.section, "tuning.bogus: unknown key"),
+                           (sections.load_config, "montecarlo.seeds: must be >= 1")):
+        with pytest.raises(ConfigError) as e:
+            check(raw if check is sections.load_config else cfg)
+        assert str(e.value).startswith(culprit), str(e.value)
+
+
+def test_an_unknown_section_is_refused_naming_it():
+    import jaxusv
+    from jaxusv import ConfigError
+
+    for source in ({"montecarl": {"seeds": 2}}, {"tunning": {}}):
+        with pytest.raises(ConfigError) as e:
+            jaxusv.load_config(source)
+        name = next(iter(source))
+        assert str(e.value).startswith(f"[{name}]: unknown section; allowed sections: ") and "montecarlo, tuning" in str(e.value)
