@@ -36,14 +36,14 @@ def _opt(default, **meta):
 @dataclass(frozen=True)
 class Simulation:
     t_final: float = _opt(200.0, positive=True, help="duration of the run, s; a whole number of dt")
-    dt: float = _opt(0.005, positive=True, help="RK4 step, s, or the wave-hold grid that adaptive substeps never cross; refused where RK4 is unstable, max beta_i/m_ii * dt >= 2.78")
+    dt: float = _opt(0.005, positive=True, help="RK4 step, s, or the wave-hold grid that adaptive substeps never cross; refused where RK4 is unstable, max beta_i/m_ii * dt >= 2.78")  # R12
     record_every: int = _opt(100, positive=True, maximum=INT32_MAX, help="steps between recorded samples; must divide t_final / dt, so every sample lies on its labelled time")
     precision: str = _opt("float64", choices=("float64", "float32"), help="floating-point precision of every leaf; float64 needs JAX's 64-bit mode")
     seed: int = _opt(0, nonnegative=True, maximum=2**63 - 1, help="wave-noise seed; trajectory i uses fold_in(key(seed), i)")  # jax.random.key takes int64
     divergence_bound: float = _opt(100.0, positive=True, help="|nu_i| above this (m/s, rad/s), or a non-finite state, counts as diverged")
     # R15: "adaptive" = error-controlled embedded pair (continuous mode), dt only places the
     # wave-hold breakpoints; "rk4" = fixed steps of dt; "auto" = adaptive in continuous mode
-    # without an actuator lag (the fast mode of R15), RK4 in sampled and lag modes
+    # without an actuator lag (its fast saturation-bounded mode), RK4 in sampled and lag modes
     # (physical modes that fixed steps resolve).  Sampled mode always steps RK4 at dt.
     integrator: str = _opt("auto", choices=("auto", "adaptive", "rk4"), help="\"adaptive\": error-controlled embedded pair; \"rk4\": fixed steps of dt; \"auto\": adaptive for the continuous law without lag, else RK4")
     pair: str = _opt("dopri5", choices=("dopri5", "bosh3"), help="embedded pair of the adaptive integrator: Dormand-Prince 5(4) or Bogacki-Shampine 3(2)")
@@ -314,7 +314,7 @@ class Config:
                     f"controller.period: {ctl.period:g} s is unstable for the sampled loop "
                     f"(max beta_i/m_ii * period must be < 2); "
                     f"largest stable period = {stability.max_period(ctl.beta, m_ii):.6g} s", key="controller.period")
-        if self.integrator().name == "adaptive":  # R15: tolerances the precision can meet
+        if self.integrator().name == "adaptive":  # tolerances the precision can meet
             floor = 1e-6 if sim.precision == "float32" else 1e-14
             for name in ("rtol", "atol"):
                 if getattr(sim, name) < floor:
@@ -328,10 +328,10 @@ class Config:
     def integrator(self) -> integrators.Integrator:
         """The integrator a run uses, :class:`~jaxusv.sim.integrators.Adaptive` (with the
         [simulation] tolerances) or :class:`~jaxusv.sim.integrators.RK4`: ``simulation.integrator``
-        with ``"auto"`` resolved (R15), here and nowhere else.  The continuous law without an actuator lag has the
+        with ``"auto"`` resolved, here and nowhere else.  The continuous law without an actuator lag has the
         fast saturation-bounded mode, which only error control resolves at a bearable cost;
         the held law (sampled mode) and a lag filter it, and fixed steps of dt serve.  Sampled
-        mode always steps RK4 at dt (R13), whatever ``simulation.integrator`` says."""
+        mode always steps RK4 at dt, whatever ``simulation.integrator`` says."""
         sim = self.simulation
         if self.controller.sampling != "continuous":
             name = "rk4"

@@ -16,8 +16,9 @@ def add_arguments(p) -> None:
     p.add_argument("--levels", type=int, default=4, help=f"number of dt halvings + 1, 2 to {MAX_LEVELS} (default 4)")
     p.add_argument("--dt", type=float, nargs="+", default=None, metavar="DT",
                    help="fixed steps to compare instead of the halvings, each dividing simulation.dt")
-    p.add_argument("--r15", action="store_true",
-                   help="the R15 study: fixed steps 5e-3 ... 2.5e-6 s against the adaptive integrator (slow: minutes)")
+    p.add_argument("--fine-steps", action="store_true",
+                   help="fixed steps from 5e-3 down to 2.5e-6 s against the adaptive integrator, the study of the "
+                        "continuous law's fast mode (slow: minutes)")
     p.add_argument("--adaptive", action="store_true", help="add the adaptive (error-controlled) run as the reference")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="Monte Carlo over wave seeds 0..N-1 at every level: means with 95 %% CIs and paired changes")
@@ -31,14 +32,14 @@ def cmd_convergence(args) -> int:
     for dt in args.dt or ():
         if not (dt > 0 and dt == dt and dt != float("inf")):
             raise ConfigError(f"--dt: must be a finite step > 0 s, got {dt!r}", key="--dt")
-    if args.r15 and args.dt:
-        raise ConfigError("--dt: --r15 sets the steps itself; give one of --r15 or --dt", key="--dt")
+    if args.fine_steps and args.dt:
+        raise ConfigError("--dt: --fine-steps sets the steps itself; give one of --fine-steps or --dt", key="--dt")
     if args.json is not None:
         io.write_target(args.json)  # a FIFO, a device, a directory or "" is refused before the study runs
     cfg = load(args)
-    dts = R15_DTS if args.r15 else args.dt
+    dts = R15_DTS if args.fine_steps else args.dt
     result = study(cfg, levels=args.levels, progress=not args.quiet, dts=dts,
-                   adaptive=True if (args.r15 or args.adaptive) else None, seeds=args.seeds)
+                   adaptive=True if (args.fine_steps or args.adaptive) else None, seeds=args.seeds)
     print(format_study(result))
     if args.json is not None:
         write_json(args.json, result)

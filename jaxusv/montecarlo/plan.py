@@ -199,7 +199,7 @@ def user_gain_sets(mc: MonteCarloKeys, law: Law) -> list:
 
 
 def _check_stability(mc: MonteCarloKeys, base: Config, sets: list, spreads: np.ndarray) -> None:
-    """R12/R13 for the lightest perturbed vessel of every level and gain set."""
+    """The RK4 and sampled-loop stability bounds for the lightest perturbed vessel of every level and gain set."""
     k = 1.0 if mc.distribution == "uniform" else NORMAL_CHECK_SIGMAS
     dt, ctl = base.simulation.dt, base.controller
     vessel = base.vessel.params()
@@ -265,7 +265,7 @@ def make_plan(cfg: Config, mc: Optional[MonteCarloKeys] = None, law_fn: Optional
     by_params = user is not None and law_fn is None  # a Law's gain sets name its params
     sets = user_gain_sets(mc, user) if by_params else gain_sets(mc, base)
     spreads = mc.level_spreads()
-    if not by_params:  # the R12 / R13 bounds are the built-in laws' (beta)
+    if not by_params:  # the stability bounds are the built-in laws' (beta)
         _check_stability(mc, base, sets, spreads)
 
     if user is not None:

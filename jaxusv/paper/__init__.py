@@ -7,8 +7,8 @@ Writes into DIR:
 - ``table2.md`` / ``table2.json``: Table 2 (RMS inputs, waves) of the paper next to
   this project's single-seed values and the Monte Carlo mean +- 95 % CI over wave
   seeds, RC and NTTC, in three integration modes named explicitly (:data:`MODES`): the
-  continuous law converged (error-controlled, R15), the same law with fixed 5 ms RK4
-  steps (not converged), and the law sampled at 200 Hz (R13); every entry with its
+  continuous law converged (error-controlled), the same law with fixed 5 ms RK4
+  steps (not converged), and the law sampled at 200 Hz; every entry with its
   convergence status, and the step-size studies (:func:`jaxusv.sim.convergence.study`);
 - ``claims.md`` / ``claims.json``: every claim of the paper (docs/MODEL.md §8) with the
   measured evidence and a verdict;

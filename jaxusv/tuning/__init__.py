@@ -3,7 +3,7 @@
 Modules, by role:
 
 - :mod:`.keys`: the ``[tuning]`` keys, ``TUNABLE``; :mod:`.section`: the section checked against its config, ``SECTIONS``;
-- :mod:`.space`: the free gains as a ``Gains`` pytree of log-coordinates, their box (R7, R12, R13);
+- :mod:`.space`: the free gains as a ``Gains`` pytree of log-coordinates, their box (the K_s bound, the RK4 and sampled-loop stability bounds);
 - :mod:`.barrier`: the reference-speed barrier on eps, derived from the model;
 - :mod:`.samples`: wave keys and perturbed vessels (Monte Carlo conventions, disjoint streams);
 - :mod:`.objective`: the cost and the ``Problem``;

@@ -128,7 +128,7 @@ def resolve(cfg: Config, law=None):
 def problem(cfg: Config, tc: Optional[Tuning] = None, wave_hold: int = 1, law=None) -> Problem:
     """The tuning problem of ``cfg`` ([tuning] ``tc``, default the config's) for its ``controller.law``
     or the Python :class:`jaxusv.Law` ``law``.  The built-in laws tune [controller] gains in the
-    model-derived box (R7, R12/R13, the barrier); a user law its named params (:func:`.space.law_space`)."""
+    model-derived box (the K_s bound of Eq. 18, the RK4 and sampled-loop stability bounds, the barrier); a user law its named params (:func:`.space.law_space`)."""
     cfg = cfg.with_sections(SECTIONS)  # a [tuning] table loaded unparsed: parsed and checked here
     tc = tc if tc is not None else section(cfg)
     the_law = resolve(cfg, law)

@@ -28,8 +28,9 @@ class Tuning(TuningKeys):
         lag = any(T > 0 for T in cfg.actuator.time_constant)
         if ctl.sampling == "continuous" and not lag and not self.allow_continuous:
             raise ConfigError(
-                "tuning: the input metrics of the continuous-mode loop depend on dt (R13); tune with "
-                "controller.sampling = \"sampled\" (e.g. period = 0.005) or an actuator lag (R14), "
+                "tuning: the input metrics of the continuous-mode loop depend on dt (fixed steps do not resolve its fast "
+                "mode); tune with controller.sampling = \"sampled\" (e.g. period = 0.005) or an actuator lag "
+                "(actuator.time_constant), "
                 "or set tuning.allow_continuous = true")
         for key in ("horizon", "eval_horizon"):
             T = getattr(self, key)

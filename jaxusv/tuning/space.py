@@ -6,12 +6,12 @@ optax, ``jax.grad`` and ``jax.jacfwd`` see only the free gains.  Every free gain
 ``g = a exp(z)`` with an anchor ``a``:
 
     beta_i = beta_i,0 exp(z),   beta_i <= margin * b_i,
-             b_i = m_ii,min * min(2.78 / dt, 2 / period [sampled])   (R12, R13)
+             b_i = m_ii,min * min(2.78 / dt, 2 / period [sampled])   (RK4 and sampled-loop stability)
              m_ii,min = the lightest perturbed inertia (corner of the perturbation box)
     eps    = eps_0 exp(z),      eps <= barrier_margin * eps_max      (the reference-speed barrier,
                                                                        docs/TUNING.md; off: > 0 only)
     K_si   = K_si,min exp(z),  z in [0, ln KS_MAX_FACTOR],
-             K_si,min = ln(1 + omega_i) / (R_i - sigma_i)            (R7; z = 0 is the bound exactly)
+             K_si,min = ln(1 + omega_i) / (R_i - sigma_i)            (Eq. 18; z = 0 is the bound exactly)
 
 and every gain stays within a factor ``GAIN_SPAN`` of its initial value (a guard
 against overflow, normally inactive).  Because z is a log-gain, a learning rate
@@ -141,7 +141,8 @@ class Space(NamedTuple):
 
 
 def beta_bound(cfg: Config, spread: float) -> np.ndarray:
-    """b_i with beta_i/m_ii * dt < 2.78 (R12) and, sampled, beta_i/m_ii * period < 2 (R13), for every perturbed vessel."""
+    """b_i with beta_i/m_ii * dt < 2.78 (RK4 stability) and, sampled, beta_i/m_ii * period < 2 (sampled-loop
+    stability), for every perturbed vessel."""
     # m and I_z are not perturbed in tuning, the added masses are
     m_ii = np.array(stability.lightest_inertias(cfg.vessel.params(), dict.fromkeys(("Xudot", "Yvdot", "Nrdot"), spread)))
     if min(m_ii) <= 0:
@@ -243,7 +244,7 @@ def law_space(law_name: str, params, tc: TuningKeys) -> Space:
     """The box of ``tc.free`` for a user law's ``params`` (a dict or NamedTuple of arrays): an entry
     whose elements are all > 0 tunes in log coordinates, g = g0 exp(z), within a factor ``GAIN_SPAN``
     of its initial value; any other entry linearly, g = g0 + z (z in the param's units, unbounded);
-    ``[tuning.bounds]`` narrows either.  The model-derived bounds (R7, R12/R13, the barrier) belong to
+    ``[tuning.bounds]`` narrows either.  The model-derived bounds (the K_s bound, the stability bounds, the barrier) belong to
     the built-in laws; a user law is guarded by these boxes, the explosion test and the fallback."""
     names = tuple(params) if isinstance(params, dict) else tuple(params._fields)
     unknown = [n for n in tc.free if n not in names]
