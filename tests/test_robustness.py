@@ -325,7 +325,7 @@ def test_command_line_keeps_compiled_kernels_between_runs(tmp_path):
     (["convergence", WAVES, "--levels", "0"], "--levels"),
     (["convergence", WAVES, "--levels", "100"], "--levels"),
     (["convergence", WAVES, "--dt", "-1"], "--dt"),
-    (["convergence", WAVES, "--r15", "--dt", "0.001"], "--r15 sets the steps"),
+    (["convergence", WAVES, "--fine-steps", "--dt", "0.001"], "--fine-steps sets the steps"),
 ])
 def test_command_flags_are_refused_not_replaced(capsys, argv, culprit):
     code, err = _run(capsys, *argv)
