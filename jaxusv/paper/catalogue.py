@@ -48,7 +48,7 @@ GALLERY = ("fig05_calm_nttc_trajectory.png", "fig09_calm_error_yaw.png", "fig17_
 
 
 def mode_note(task: dict) -> str:
-    """A run's integration mode and convergence status (R15), e.g. "continuous, fixed step RK4 5 ms: not converged"."""
+    """A run's integration mode and convergence status, e.g. "continuous, fixed step RK4 5 ms: not converged"."""
     return f"{MODE_LABEL[task['mode']]}: {task['status']['status']}"
 
 

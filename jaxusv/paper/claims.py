@@ -124,7 +124,7 @@ def _c2(e: Evidence) -> dict:
                   [_seg_line(f"calm line, NTTC ({e.c0})", cseg["calm_line"]), _seg_line("calm curve, NTTC", cseg["calm_curve"]),
                    _seg_line(f"{e.ws0}, NTTC", wseg)] + e.mc_region("nttc"),
                   _verdict(ok),
-                  "See M1: with K_s at its R7 lower bound the switching term pushes every component to "
+                  "See M1: with K_s at its lower bound ln(1+ω_i)/(R_i − σ_i) the switching term pushes every component to "
                   f"|δη_i| = ln(1+ω_i)/K_si = R_i − σ_i ({eq[0] / R:.2f} R_p, {eq[2] / Ryaw:.2f} R_yaw: inside the "
                   f"boundary band), and the position pair ({eq[0]:.1f}, {eq[1]:.1f}) m lies outside the {R:g} m "
                   "circle, so the region potential holds the ship just outside it.")
@@ -217,8 +217,8 @@ def _c7(e: Evidence) -> dict:
                   _verdict(None if None in ex.values()
                            else (ex["rc"] > ex["nttc"] and e.wseg["nttc"].get("inside", 0) > 0.9),
                            partly=bool(ex["rc"] and ex["nttc"] is not None and ex["rc"] > ex["nttc"])),
-                  f"At q = {e.cfg_w.waves.intensity:g} (R11) the wave force has a standard deviation of only "
-                  f"{wave_force_std(e.cfg_w):.2f} N, so under both laws the paths look almost straight; the R11 rows "
+                  f"At a white-noise intensity q = {e.cfg_w.waves.intensity:g} the wave force has a standard deviation of only "
+                  f"{wave_force_std(e.cfg_w):.2f} N, so under both laws the paths look almost straight; the wave-intensity rows "
                   "of sensitivity.md show stronger seas.")
 
 
@@ -291,7 +291,8 @@ def _c10(e: Evidence) -> dict:
                f"Judged on the converged mode (the model's numbers, not the step size's): within "
                f"{100 * REPRODUCED_REL:g} % counts as reproduced. The fixed-step continuous values are dominated by "
                "integration error during the saturated approach from "
-               f"{e.ws['rc'].distance[0]:.0f} m away (R15); the sampled law is another controller (R13). The RMS is "
+               f"{e.ws['rc'].distance[0]:.0f} m away (fixed steps do not resolve its fast mode); the sampled law "
+               "(a zero-order hold) is another controller. The RMS is "
                "dominated by that approach, so it also depends on anything that shapes the transient.")
     c["reading"] = rd
     return c
@@ -313,7 +314,8 @@ def claims_md(claims: list, mech: list, size: Size, cfg_c: Config, t2: dict) -> 
     if size.name != "full":
         L += ["**Quick run: short horizons and few seeds; verdicts may differ from the full run.**", ""]
     L += ["## Reading of the paper's Table 2", ""] + [f"- {x}" for x in reading_lines(c10["reading"], t2)] + [
-        "- The fixed-step continuous values (RK4 5 ms) are not converged (R15) and are kept in table2.md only "
+        "- The fixed-step continuous values (RK4 5 ms) are not converged (the fast mode of the approach needs "
+        "dt < ~7e-6 s) and are kept in table2.md only "
         "beside the converged ones.", ""]
     L += ["| claim | paper figures | verdict |", "|---|---|---|"]
     L += [f"| {c['id']}: {c['claim']} | {c['figures']} | **{c['verdict']}** |" for c in claims]

@@ -113,7 +113,7 @@ def trajectory_zooms(run, label: Optional[str] = None, zooms=PAPER_ZOOMS, title:
     ax.set_title("(a) whole run")
     for tj, a, b in centre_jumps(s):
         ylo = min(s.eta0[:, 1].min(), s.eta[:, 1].min())
-        ax.annotate(f"centre jumps {np.hypot(*(b - a)):.0f} m\nat t = {tj:g} s (R3)", xy=(b[0], (a[1] + b[1]) / 2),
+        ax.annotate(f"centre jumps {np.hypot(*(b - a)):.0f} m\nat t = {tj:g} s", xy=(b[0], (a[1] + b[1]) / 2),
                     xytext=(s.eta0[0, 0], (a[1] + b[1]) / 2 + 0.6 * (ylo - (a[1] + b[1]) / 2)), fontsize=9,
                     arrowprops=dict(arrowstyle="->", lw=0.7))
     letters = "bcdefg"

@@ -40,7 +40,7 @@ def crest_times(cfg: Config) -> list:
 
 
 def centre_jump(cfg: Config) -> float:
-    """The jump of y0 = K_r sin(w (t - phase_time)) at t_switch (m; R3)."""
+    """The jump of y0 = K_r sin(w (t - phase_time)) at t_switch (m; the printed phase_time = 80 s makes it ~93 m)."""
     tr = cfg.trajectory
     return tr.amplitude * math.sin(tr.frequency * (tr.t_switch - tr.phase_time))
 
@@ -56,7 +56,7 @@ def _m1(sj: dict, cfg_w: Config) -> dict:
     reg = cfg_w.region
     nt = sj["waves"]["continuous_rk4"]["nttc"]  # the final position converges at 5 ms (table2.md)
     rows = []
-    for key in ("baseline", "R7_ks2x", "R7_ks_spec", "R8_sigma3_005R", "R8_sigma3_05R"):
+    for key in ("baseline", "ks_2x", "ks_example", "sigma3_005R", "sigma3_05R"):
         if key not in nt:
             continue
         alt = next(a for a in alternatives(cfg_w) if a.key == key)
@@ -74,7 +74,8 @@ def _m1(sj: dict, cfg_w: Config) -> dict:
             "text": ("Eq. 15 adds −Jᵀ(exp(|K_s δη|) − 1 − ω) sgn(δη). For |δη_i| < ln(1+ω_i)/K_si the bracket is "
                      "negative, so the term pushes component i *away* from the centre; beyond it, towards it. "
                      "Inside the region nothing else acts on the position (Ξ_e = 0), so each component settles at "
-                     f"ln(1+ω_i)/K_si. With K_s at the R7 bound that is R_i − σ_i = {eq[0]:.1f} m, {eq[1]:.1f} m and "
+                     f"ln(1+ω_i)/K_si. With K_s at its lower bound ln(1+ω_i)/(R_i − σ_i) that is "
+                     f"R_i − σ_i = {eq[0]:.1f} m, {eq[1]:.1f} m and "
                      f"{math.degrees(eq[2]):.1f}°: the paper's Eq. 27 treats the region as the box [−R, R]³, but the "
                      f"position region is a circle, and the box corner ({eq[0]:.1f}, {eq[1]:.1f}) lies "
                      f"{np.hypot(eq[0], eq[1]):.2f} m from the centre, outside the {R:g} m circle, so the ship rests "
@@ -83,7 +84,8 @@ def _m1(sj: dict, cfg_w: Config) -> dict:
                      f"itself inside the {BAND:g} boundary band. A K_s large enough that sqrt(2)·ln(1+ω)/K_s < "
                      f"{BAND:g} R_p (e.g. 2 × bound) puts the ship inside, at the predicted box corner."),
             "evidence": ["measured: the fixed-step (RK4 5 ms) Monte Carlo of sensitivity.md; its RMS inputs are not "
-                         "converged (R15), but the final position moves by under 1 mm per halving of dt (table2.md)"]
+                         "converged (fixed steps do not resolve the approach's fast mode), but the final position moves "
+                         "by under 1 mm per halving of dt (table2.md)"]
             + rows}
 
 
@@ -100,7 +102,7 @@ def _m2(calm: dict, cfg_c: Config) -> dict:
     return {"id": "M2", "title": "Adaptive estimates drift far from the true parameters",
             "text": ("While the ship is far outside the region, Ξ_e grows like f·δ (quartic potential), so "
                      f"ν_re = −ε Jᵀ Ξ_e is of order 1e4-1e5 m/s at t = 0 ({d0:.0f} m away) and 1e7 m/s after the "
-                     f"{centre_jump(cfg_c):.0f} m jump of the calm trajectory at t = {tr.t_switch:g} s (R3). The "
+                     f"{centre_jump(cfg_c):.0f} m jump of the calm trajectory at t = {tr.t_switch:g} s. The "
                      "saturated input cannot follow, r_e stays huge, and the update law θ̂' = −Γ Φᵀ r_e integrates "
                      "it: θ̂ leaves the true values within seconds and never returns (no projection). After the jump, "
                      "Y_|r|v's estimate is about −1e7, which turns the sway feed-forward Φθ̂ into a relay: τ_v "
@@ -135,7 +137,7 @@ def _m5(sj: dict, cfg_w: Config) -> dict:
     tvs = {mode: {law: laws[law]["baseline"]["tv"]["mean"][2] for law in LAWS} for mode, laws in sj["waves"].items()}
     return {"id": "M5", "title": f"At {1 / T:g} Hz the sampled velocity loops ring at the Nyquist frequency",
             "text": (f"With the law held over T = {T * 1e3:g} ms, the velocity loop m_ii r_e' = −β_i r_e becomes "
-                     "r_e[k+1] = (1 − β_i T / m_ii) r_e[k]. For yaw, 1 − β_3 T / m_33 is close to −1 (R13 only "
+                     "r_e[k+1] = (1 − β_i T / m_ii) r_e[k]. For yaw, 1 − β_3 T / m_33 is close to −1 (a sampled loop only "
                      "requires β_i T / m_ii < 2): every kick (a wave impulse, the yaw potential switching on at "
                      "the bound, NTTC's sgn term) rings with alternating sign every sample, decaying slowly. "
                      "The sampled controller's τ_r RMS and total variation are dominated by this ringing, not by "
@@ -150,9 +152,9 @@ def _m4(calm: dict, cfg_c: Config) -> dict:
     tr = cfg_c.trajectory
     tangent = math.degrees(math.atan2(tr.amplitude * tr.frequency, tr.speed))  # psi0 at t_switch with phase_time = t_switch
     frac = {law: calm[law]["result"].metrics["in_region_fraction"][0] for law in LAWS}
-    return {"id": "M4", "title": f"The printed trajectory jumps at t = {tr.t_switch:g} s (R3)",
+    return {"id": "M4", "title": f"The printed trajectory jumps at t = {tr.t_switch:g} s",
             "text": (f"y0 = K_r sin(w(t − {tr.phase_time:g})) jumps from 0 to {centre_jump(cfg_c):.0f} m at "
                      f"t = {tr.t_switch:g} s, so both laws leave the region for ~70 s in the calm scenario "
-                     f"(Figures 4-9). With phase_time = {tr.t_switch:g} (sensitivity.md, R3) y0 is continuous, but "
+                     f"(Figures 4-9). With phase_time = {tr.t_switch:g} (sensitivity.md, row phase_200) y0 is continuous, but "
                      f"ψ0 still jumps from the LOS angle to the tangent angle ({tangent:.0f}°)."),
             "evidence": [f"calm whole-run in-region fraction: RC {frac['rc']:.3f}, NTTC {frac['nttc']:.3f}"]}

@@ -13,10 +13,10 @@ from .fmt import vec
 LAWS = ("rc", "nttc")
 #: Table 2 of the paper: RMS of [tau_u N, tau_v N, tau_r N m] (waves, 200 s, straight line).
 PAPER_TABLE2 = {"rc": (6.41, 3.71, 1.26), "nttc": (4.65, 3.45, 1.14)}
-#: Integration modes of Table 2 (R13, R15), each named explicitly (never the config's default):
-#: the paper's continuous law integrated to convergence by the error-controlled pair, the same
-#: law with fixed 5 ms RK4 steps (which do not resolve R15's fast mode), and the law sampled at
-#: 200 Hz (R13, RK4 of the held law at 5 ms).
+#: Integration modes of Table 2, each named explicitly (never the config's default): the
+#: paper's continuous law integrated to convergence by the error-controlled pair, the same law
+#: with fixed 5 ms RK4 steps (which do not resolve the approach's fast mode, docs/MODEL.md §7),
+#: and the law sampled at 200 Hz (a zero-order hold, RK4 of the held law at 5 ms).
 MODES = {"converged": {"controller.sampling": "continuous", "simulation.integrator": "adaptive"},
          "continuous_rk4": {"controller.sampling": "continuous", "simulation.integrator": "rk4"},
          "sampled": {"controller.sampling": "sampled", "controller.period": 0.005, "simulation.integrator": "rk4"}}
@@ -34,7 +34,7 @@ SENSITIVITY_MODES = ("continuous_rk4", "sampled")
 #: calm runs (2000 s) stay on fixed 5 ms steps, for the reason in CALM_MODE_WHY.
 FIGURE_MODES = {"calm": "continuous_rk4", "waves": "converged"}
 CALM_MODE_WHY = ("converged, the calm run is not affordable: its first 20 s alone took 1.6 M adaptive steps "
-                 "(5 min on a shared 2-core CPU), and the jump of R3 at t_switch restarts the approach with "
+                 "(5 min on a shared 2-core CPU), and the trajectory's jump at t_switch restarts the approach with "
                  "|ν_re| ~ 1e7 m/s")
 DOF = ("τu [N]", "τv [N]", "τr [N m]")
 
@@ -50,7 +50,7 @@ SEGMENTS = {"calm_line": (50.0, 200.0), "calm_curve": (300.0, math.inf), "waves"
 @dataclass(frozen=True)
 class Size:
     """How much to compute: horizons (s), seeds, step-size levels, Monte Carlo lane width;
-    the converged mode's seeds and lane width (R15: ~100x the cost of a 5 ms run)."""
+    the converged mode's seeds and lane width (it costs ~100x a 5 ms run: the fast mode sets its steps)."""
 
     name: str
     calm_t_final: float
@@ -87,14 +87,15 @@ def scenario(name: str, law: str = "nttc", mode: Optional[str] = None, size: Siz
     return cfg.updated(changes) if changes else cfg
 
 
-# Alternative resolutions of the paper's gaps (the R-choices of docs/MODEL.md)
+# Alternative resolutions of the paper's gaps (docs/MODEL.md)
 
 @dataclass(frozen=True)
 class Alternative:
-    """One changed choice: ``changes`` (dotted keys) applied to ``scenarios`` for ``laws``."""
+    """One changed choice: ``changes`` (dotted keys) applied to ``scenarios`` for ``laws``;
+    ``key`` labels its outputs, ``varies`` names the choice it changes."""
 
     key: str
-    rchoice: str
+    varies: str
     label: str
     changes: dict
     scenarios: tuple = ("calm", "waves")
@@ -113,25 +114,26 @@ def alternatives(base: Optional[Config] = None) -> list:
     nttc_only = "RC has no switching term: identical to the baseline"
     return [
         Alternative("baseline", "—", "docs/MODEL.md defaults (paper preset)", {}),
-        Alternative("R3_phase200", "R3", f"trajectory.phase_time = {traj.t_switch:g} (y0 continuous at "
+        Alternative("phase_200", "sinusoid phase", f"trajectory.phase_time = {traj.t_switch:g} (y0 continuous at "
                     f"t = {traj.t_switch:g} s)",
                     {"trajectory.phase_time": traj.t_switch}, ("calm",), note="curved part only"),
-        Alternative("R4_printed", "R4", f"trajectory.curve_yaw = \"printed\" (ψ0 = w K_r cos(w(t-{traj.phase_time:g})))",
+        Alternative("yaw_printed", "heading on the curve",
+                    f"trajectory.curve_yaw = \"printed\" (ψ0 = w K_r cos(w(t-{traj.phase_time:g})))",
                     {"trajectory.curve_yaw": "printed"}, ("calm",), note="curved part only"),
-        Alternative("R7_ks2x", "R7", "controller.ks = 2 × bound = " + vec(2 * k for k in kb),
+        Alternative("ks_2x", "switching gain K_s", "controller.ks = 2 × bound = " + vec(2 * k for k in kb),
                     {"controller.ks": [2 * k for k in kb]}, laws=("nttc",), note=nttc_only),
-        Alternative("R7_ks_spec", "R7", "controller.ks = [0.3, 0.3, 8.0] (docs/MODEL.md §9 example)",
+        Alternative("ks_example", "switching gain K_s", "controller.ks = [0.3, 0.3, 8.0] (docs/MODEL.md §9 example)",
                     {"controller.ks": [0.3, 0.3, 8.0]}, laws=("nttc",), note=nttc_only),
-        Alternative("R8_sigma3_005R", "R8", f"σ3 = {rel:g} R_yaw = {rel * Ryaw:.5f} rad (position's σ/R)",
+        Alternative("sigma3_005R", "yaw margin σ3", f"σ3 = {rel:g} R_yaw = {rel * Ryaw:.5f} rad (position's σ/R)",
                     {"controller.sigma": [*sigma[:2], rel * Ryaw]}, laws=("nttc",), note=nttc_only),
-        Alternative("R8_sigma3_05R", "R8", f"σ3 = 0.5 R_yaw = {0.5 * Ryaw:.5f} rad",
+        Alternative("sigma3_05R", "yaw margin σ3", f"σ3 = 0.5 R_yaw = {0.5 * Ryaw:.5f} rad",
                     {"controller.sigma": [*sigma[:2], 0.5 * Ryaw]}, laws=("nttc",), note=nttc_only),
-        Alternative("R9_theta_true", "R9", "initial.theta_hat = \"true\" (the vessel's values)",
+        Alternative("theta_true", "initial θ̂", "initial.theta_hat = \"true\" (the vessel's values)",
                     {"initial.theta_hat": "true"}),
-        Alternative("R11_q_dt", "R11", f"waves.intensity = dt = {base.simulation.dt:g} (MSS-style N(0,1) per step)",
+        Alternative("q_dt", "wave intensity q", f"waves.intensity = dt = {base.simulation.dt:g} (MSS-style N(0,1) per step)",
                     {"waves.intensity": base.simulation.dt}, ("waves",)),
-        Alternative("R11_q_force_std", "R11",
+        Alternative("q_force_std", "wave intensity q",
                     f"waves.intensity = 1/(λ w0) = {1 / (w.lambda_ * w.omega0):g} (wave-force std = σ_w)",
                     {"waves.intensity": 1.0 / (w.lambda_ * w.omega0)}, ("waves",)),
-        Alternative("R1_skjetne2004", "R1", "vessel.preset = \"skjetne2004\"", {"vessel.preset": "skjetne2004"}),
+        Alternative("skjetne2004", "vessel coefficients", "vessel.preset = \"skjetne2004\"", {"vessel.preset": "skjetne2004"}),
     ]

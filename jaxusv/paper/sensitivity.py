@@ -39,10 +39,12 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config, cfg_c: Config) -> str:
     alts = {a.key: a for a in alternatives(cfg_w)}
     t_switch = cfg_c.trajectory.t_switch
     L = ["# Sensitivity to the paper's gaps", "",
-         "Each row changes one unstated or inconsistent choice of the paper (the R-choices of docs/MODEL.md) and reruns the "
+         "Each row changes one unstated or inconsistent choice of the paper (a resolution of docs/MODEL.md, "
+         "named in the 'varies' column) and reruns the "
          "scenario; (±x) is the change from the baseline row. A blank law column means the change cannot act on "
          "that law (K_s and σ enter only NTTC's switching term; RC rows would equal the baseline).",
-         "The alternatives run with fixed 5 ms RK4 steps (continuous law: **not converged**, R15; the sampled law's "
+         "The alternatives run with fixed 5 ms RK4 steps (continuous law: **not converged**, the fixed step does not "
+         "resolve the approach's fast mode; the sampled law's "
          "values converge within ~2 %): each row is a fixed-step Monte Carlo, cheap enough for every alternative. "
          "They say how far each choice moves the results at fixed dt; the converged values of the baseline are in "
          "table2.md.", ""]
@@ -52,7 +54,7 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config, cfg_c: Config) -> str:
         n = next(iter(laws["rc"].values()))["n"]
         conv = ", not converged" if mode == "continuous_rk4" else ""
         L += [f"## Table 2 values under waves: {MODE_LABEL[mode]}{conv} (mean over {n} wave seeds)", "",
-              "| R | alternative | RC RMS τu | RC RMS τv | RC RMS τr | NTTC RMS τu | NTTC RMS τv | NTTC RMS τr "
+              "| varies | alternative | RC RMS τu | RC RMS τv | RC RMS τr | NTTC RMS τu | NTTC RMS τv | NTTC RMS τr "
               "| RC in-region | NTTC in-region | NTTC boundary | NTTC final \\|δx\\|, \\|δy\\| [m], \\|δψ\\| [deg] |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         base = {law: laws[law]["baseline"] for law in LAWS}
@@ -70,15 +72,15 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config, cfg_c: Config) -> str:
             cells.append(num(nt["boundary_fraction"]["mean"]))
             fd = nt["final_abs_delta_eta"]["mean"]
             cells.append(f"{fd[0]:.2f}, {fd[1]:.2f}, {math.degrees(fd[2]):.2f}")
-            L.append(f"| {alt.rchoice} | {alt.label} | " + " | ".join(cells) + " |")
+            L.append(f"| {alt.varies} | {alt.label} | " + " | ".join(cells) + " |")
         L.append("")
     L += [f"## Calm scenario (docs/MODEL.md §3, single run, no waves, {MODE_LABEL[FIGURE_MODES['calm']]}): "
-          "where R3 and R4 act", "",
-          f"R3 and R4 only change the curved part (t > {t_switch:g} s). Segment columns use the recorded samples: "
+          "where the sinusoid phase and the curve heading act", "",
+          f"They only change the curved part (t > {t_switch:g} s). Segment columns use the recorded samples: "
           f"line = t in {list(SEGMENTS['calm_line'])} s, curve = t ≥ {SEGMENTS['calm_curve'][0]:g} s; "
           "'in' = fraction inside the region, 'bnd' = fraction of inside samples in the boundary band "
           "(|δp| ≥ 0.95 R_p or |δψ| ≥ 0.95 R_yaw).", "",
-          "| R | alternative | law | RMS τu | RMS τv | RMS τr | whole-run in-region | line in / bnd | curve in / bnd "
+          "| varies | alternative | law | RMS τu | RMS τv | RMS τr | whole-run in-region | line in / bnd | curve in / bnd "
           "| curve exits |", "|---|---|---|---|---|---|---|---|---|---|"]
     for key, alt in alts.items():
         if "calm" not in alt.scenarios:
@@ -91,7 +93,7 @@ def sensitivity_md(sj: dict, size: Size, cfg_w: Config, cfg_c: Config) -> str:
             m, mb = r["metrics"], b["metrics"]
             seg = r["segments"]
             ln, cv = seg.get("calm_line", {}), seg.get("calm_curve", {})
-            L.append(f"| {alt.rchoice} | {alt.label} | {law.upper()} | "
+            L.append(f"| {alt.varies} | {alt.label} | {law.upper()} | "
                      + " | ".join(delta(m["rms_tau"][i], mb["rms_tau"][i]) for i in range(3)) + " | "
                      + delta(m["in_region_fraction"], mb["in_region_fraction"]) + " | "
                      + f"{num(ln.get('inside'), 2)} / {num(ln.get('boundary'), 2)} | "
@@ -126,5 +128,5 @@ def _which_matters(sj: dict, alts: dict) -> list:
                 rel = max(abs(r["metrics"]["rms_tau"][i] / b["metrics"]["rms_tau"][i] - 1) for i in range(3))
                 din = r["metrics"]["in_region_fraction"] - b["metrics"]["in_region_fraction"]
                 parts.append(f"calm {law.upper()}: RMS moves by up to {100 * rel:.1f} %, in-region fraction {din:+.2f}")
-        lines.append(f"{alt.rchoice} ({alt.label}): " + "; ".join(parts))
+        lines.append(f"{alt.varies} ({alt.label}): " + "; ".join(parts))
     return lines

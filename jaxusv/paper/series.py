@@ -69,7 +69,7 @@ def runs_of(runs) -> dict:
 
 
 def _break_jumps(t, xy, factor: float = 20.0):
-    """Insert NaN rows where the path jumps (R3: y0 jumps at t_switch), so no line is drawn across."""
+    """Insert NaN rows where the path jumps (y0 jumps at t_switch), so no line is drawn across."""
     step = np.hypot(*np.diff(xy, axis=0).T)
     typical = np.median(step) if len(step) else 0.0
     jumps = np.nonzero(step > factor * max(typical, 1e-9) + 1.0)[0]

@@ -1,6 +1,6 @@
 """Table 2 of the paper (RMS of the inputs under waves) against this reproduction, per
 integration mode (:data:`~jaxusv.paper.scenarios.MODES`): single seed and Monte Carlo over
-wave seeds, each with its convergence status (R15), and the step-size studies."""
+wave seeds, each with its convergence status (:func:`jaxusv.sim.convergence.status`), and the step-size studies."""
 from __future__ import annotations
 
 import numpy as np
@@ -128,10 +128,10 @@ def table2_md(t2: dict, cfg: Config) -> str:
     sim = cfg.simulation
     L = ["# Table 2: RMS of the control inputs under waves", "",
          f"Scenario (docs/MODEL.md §6): straight-line region, waves σ_w = {cfg.waves.sigma:g}, λ = {cfg.waves.lambda_:g}, "
-         f"w0 = {cfg.waves.omega0:g} rad/s, intensity q = {cfg.waves.intensity:g} (R11), t_final = {sim.t_final:g} s, "
+         f"w0 = {cfg.waves.omega0:g} rad/s, white-noise intensity q = {cfg.waves.intensity:g}, t_final = {sim.t_final:g} s, "
          f"wave force held over dt = {sim.dt * 1e3:g} ms, {sim.precision}. RMS of the saturated input: the integral of "
          "τ² over the run (adaptive: over its substeps; fixed step: over every step).",
-         "Integration modes (R13, R15), each named explicitly: " + "; ".join(
+         "Integration modes, each named explicitly: " + "; ".join(
              f"**{e['label']}** (" + ", ".join(f"{k} = {v}" for k, v in e["changes"].items()) + ")"
              for e in t2["modes"].values()) + ".",
          f"Single seed: wave key fold_in(key({sim.seed}), 0), i.e. `jaxusv simulate sweeps/paper_waves.toml` with the "
@@ -178,7 +178,7 @@ def table2_md(t2: dict, cfg: Config) -> str:
 def _study_md(t2: dict) -> list:
     """The step-size studies: fixed steps dt / 2^j, and in continuous mode the adaptive reference."""
     L = ["", "## Step-size study (single seed; dt halved, same wave path held on the base grid)", "",
-         "Continuous mode: during the approach a fast, saturation-bounded mode (R15) needs dt < ~7e-6 s, so the "
+         "Continuous mode: during the approach a fast, saturation-bounded mode needs dt < ~7e-6 s, so the "
          "fixed-step input metrics depend on dt; the adaptive run is the reference and the last column is each "
          "fixed step's relative distance from it. Sampled mode: the held law is resolved by the fixed steps.", ""]
     for mode, e in t2["modes"].items():

@@ -1,7 +1,7 @@
 """The computations of a reproduction, as independent tasks run on worker threads:
 the calm and waves figure runs (with the single-run alternatives), the step-size
 studies, and the Monte Carlo of Table 2 with the waves rows of the sensitivity table.
-Every run carries its convergence status (:func:`jaxusv.sim.convergence.status`, R15)."""
+Every run carries its convergence status (:func:`jaxusv.sim.convergence.status`)."""
 from __future__ import annotations
 
 import concurrent.futures as cf
@@ -24,12 +24,12 @@ ENGINE = "jaxusv.montecarlo.run"
 
 
 def run_status(res: Result) -> dict:
-    """The convergence status of a single run's input metrics (R15)."""
+    """The convergence status of a single run's input metrics."""
     return status(settings(res.config, record=False), res.metrics)
 
 
 def calm_task(law: str, size: Size, seed: int) -> dict:
-    """The calm figure run, then every calm alternative (same compiled program but R4's)."""
+    """The calm figure run, then every calm alternative (same compiled program but the printed-heading one's)."""
     base = scenario("calm", law, size=size, seed=seed)
     res = simulate(base)
     out = {"result": res, "status": run_status(res), "mode": FIGURE_MODES["calm"], "alternatives": {}}
@@ -43,12 +43,12 @@ def calm_task(law: str, size: Size, seed: int) -> dict:
 
 
 def waves_task(law: str, size: Size, seed: int) -> dict:
-    """The waves figure run, and for NTTC the R7 alternative with twice the bound."""
+    """The waves figure run, and for NTTC the alternative with twice the K_s bound."""
     base = scenario("waves", law, size=size, seed=seed)
     res = simulate(base)
     out = {"result": res, "status": run_status(res), "mode": FIGURE_MODES["waves"]}
-    if law == "nttc":  # the R7 alternative with the switching term's box inside the circle
-        alt = next(a for a in alternatives(base) if a.key == "R7_ks2x")
+    if law == "nttc":  # twice the K_s bound: the switching term's box inside the circle
+        alt = next(a for a in alternatives(base) if a.key == "ks_2x")
         out["ks2x"] = simulate(base, changes=alt.changes)
         out["ks2x_status"] = run_status(out["ks2x"])
     return out
