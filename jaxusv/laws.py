@@ -27,7 +27,7 @@ from .model.law import Law, LawContext, LawError, checked_param
 
 
 def config_gains(cfg: Config) -> Gains:
-    """The controller gains of a config as float64 NumPy leaves (K_s resolved, R7)."""
+    """The controller gains of a config as float64 NumPy leaves (K_s resolved: unset means its lower bound)."""
     f = lambda x: np.asarray(x, np.float64)
     ctl = cfg.controller
     return Gains(kp=f(ctl.kp), eps=f(ctl.eps), beta=f(ctl.beta), gamma=f(ctl.gamma), omega=f(ctl.omega),
@@ -35,7 +35,7 @@ def config_gains(cfg: Config) -> Gains:
 
 
 def config_theta_hat(cfg: Config) -> np.ndarray:
-    """initial.theta_hat (8,), the vessel's values for "true" (R9)."""
+    """initial.theta_hat (8,), the vessel's values for "true"."""
     theta0 = cfg.initial.theta_hat
     if theta0 == "true":
         vessel = cfg.vessel.params()
@@ -55,7 +55,8 @@ def _builtin(name: str) -> Law:
                kernel=functools.partial(control.law, name))
 
 
-#: Region tracking with a reference velocity (R6): params the [controller] gains, state theta_hat (8,).
+#: The paper's traditional region control, NTTC without its switching term: params the
+#: [controller] gains, state theta_hat (8,).
 RC = _builtin("rc")
 #: The non-linear time-varying control of Eq. 15: the same params and state as RC.
 NTTC = _builtin("nttc")

@@ -30,7 +30,7 @@ def run(config, out, *, law=None, law_fn: Optional[Callable] = None, resume: boo
     code, params and state are recorded (``law.json``) and a resume with another is refused.
     With several processes, process 0 merges once the others' chunk files are all in ``out``
     (or ``timeout_s`` passed: the merge then names what is missing).  ``summary.json`` carries
-    each law's convergence status (R15, :func:`jaxusv.sim.convergence.status`), printed
+    each law's convergence status (:func:`jaxusv.sim.convergence.status`), printed
     unless ``quiet``."""
     t_start = time.perf_counter()
     out = Path(out)

@@ -10,8 +10,9 @@ at the paper's initial state).  It enters the held law twice:
   a rate eps * k_H with k_H the spectral radius of L^-1 dXi_e/d delta_eta.
 
 Both must stay inside the stability interval of the discretisation, the same rate bound r
-as beta_i/m_ii (R12, R13: r = min(2.78 / dt, 2 / period)), evaluated at the initial state,
-where |delta_eta| and therefore both rates are largest on the approach:
+as beta_i/m_ii (RK4's real-axis bound and the sampled loop's: r = min(2.78 / dt, 2 / period)),
+evaluated at the initial state, where |delta_eta| and therefore both rates are largest on the
+approach:
 
     eps_max = r / max(k_C, k_H)
 
@@ -59,6 +60,6 @@ def eps_barrier(settings: Settings, params: Params) -> Barrier:
         jnp.zeros(3, jnp.float64))
     k_C = float(np.linalg.norm(np.asarray(A), 2))
     period = settings.period_steps * settings.dt if settings.sampling == "sampled" else None
-    r = float(stability.beta_bound([1.0], settings.dt, period)[0])  # the R12 / R13 rate bound
+    r = float(stability.beta_bound([1.0], settings.dt, period)[0])  # the fixed-step and sampling rate bound
     k = max(k_C, k_H)
     return Barrier(r / k if k > 0 else math.inf, r, k_C, k_H, float(np.linalg.norm(np.asarray(x))))
