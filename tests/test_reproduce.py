@@ -125,13 +125,13 @@ def test_quick_claims_and_sensitivity(quick_dir):
         assert f"## {i}:" in text
     sj = json.loads((quick_dir / "sensitivity.json").read_text())
     keys = {a["key"] for a in sj["alternatives"]}
-    assert {"R3_phase200", "R4_printed", "R7_ks2x", "R8_sigma3_05R", "R9_theta_true", "R11_q_dt",
-            "R1_skjetne2004"} <= keys
+    assert {"phase_200", "yaw_printed", "ks_2x", "sigma3_05R", "theta_true", "q_dt",
+            "skjetne2004"} <= keys
     assert set(sj["waves"]) == set(reproduce.SENSITIVITY_MODES)  # fixed-step only: converged costs ~100x
     for mode in reproduce.SENSITIVITY_MODES:
-        assert "R7_ks2x" in sj["waves"][mode]["nttc"] and "R7_ks2x" not in sj["waves"][mode]["rc"]
-        assert "R3_phase200" not in sj["waves"][mode]["rc"]  # curved part only: calm
-    assert "R3_phase200" in sj["calm"]["rc"] and "R4_printed" in sj["calm"]["nttc"]
+        assert "ks_2x" in sj["waves"][mode]["nttc"] and "ks_2x" not in sj["waves"][mode]["rc"]
+        assert "phase_200" not in sj["waves"][mode]["rc"]  # curved part only: calm
+    assert "phase_200" in sj["calm"]["rc"] and "yaw_printed" in sj["calm"]["nttc"]
     sens_md = (quick_dir / "sensitivity.md").read_text()
     assert "Which gap matters" in sens_md and "not converged" in sens_md
     # the reading of the paper: every Table 2 number is either reproduced or not, by the converged values
@@ -150,7 +150,7 @@ def test_quick_claims_and_sensitivity(quick_dir):
 def test_quick_switching_equilibrium(quick_dir):
     # M1: with 2 x the R7 bound, NTTC's position components rest near ln(1+omega)/K_s = 0.95 m, inside the circle.
     sj = json.loads((quick_dir / "sensitivity.json").read_text())
-    r = sj["waves"]["continuous_rk4"]["nttc"]["R7_ks2x"]["final_abs_delta_eta"]["mean"]
+    r = sj["waves"]["continuous_rk4"]["nttc"]["ks_2x"]["final_abs_delta_eta"]["mean"]
     assert r[0] == pytest.approx(0.95, rel=0.15) and r[1] == pytest.approx(0.95, rel=0.15)
     base = sj["waves"]["continuous_rk4"]["nttc"]["baseline"]["final_distance"]["mean"]
     assert base == pytest.approx(2.0, abs=0.02)  # at the R7 bound: on the circle
