@@ -1,6 +1,6 @@
 """Plain NumPy peer of the jaxusv closed loop: one trajectory, one Python loop over steps.
 
-This is the "what a scientist writes first" baseline of ``jaxusv bench``: the same
+This is the "what a scientist writes first" baseline of ``python -m benchmarks``: the same
 maths as :mod:`jaxusv` (docs/MODEL.md §1-7, §10) -- RK4 of the closed loop with the RC/NTTC
 law evaluated at all four stages, ``nu_re_dot`` in closed form (R5), the NTTC
 switching term, saturation (R10), the exactly discretised wave filters (R11) and

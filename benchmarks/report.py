@@ -1,4 +1,4 @@
-"""The benchmark's outputs: the text table printed by ``jaxusv bench`` and the plots
+"""The benchmark's outputs: the text table printed by ``python -m benchmarks`` and the plots
 (Matplotlib figures built without pyplot)."""
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def format_table(res: dict) -> str:
     lines = []
     ext = (f"; timed over {sc['t_final']:g} s, {sc['full_t_final']:g} s walls EXTRAPOLATED"
            if sc["extrapolated"] else "")
-    lines.append(f"jaxusv bench: {sc['law']} {sc['sampling']}, waves={'on' if sc['waves'] else 'off'}, "
+    lines.append(f"python -m benchmarks: {sc['law']} {sc['sampling']}, waves={'on' if sc['waves'] else 'off'}, "
                  f"trajectory {sc['trajectory']}, dt={sc['dt']:g} s, {sc['n_steps']} steps/trajectory{ext}")
     nb = res["numba"]
     lines.append(f"device {mc['device']} ({mc['cpu_model']}, {mc['cores']} cores, {' '.join(mc['simd'])}); "
