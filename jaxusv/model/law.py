@@ -37,7 +37,7 @@ class LawContext(NamedTuple):
     """What a law sees besides its params and the state: the run's numbers (batched or
     differentiated with the rollout), vectors as arrays.  ``eta0(t, eta (3,)) -> (3,)`` is the
     region centre [x0, y0, psi0] of the run's trajectory (docs/MODEL.md §3; the LOS yaw depends
-    on ``eta``); ``tau_max`` (3,) the saturation [N, N, N m] of ``controller.tau_max`` (R10).
+    on ``eta``); ``tau_max`` (3,) the saturation [N, N, N m] of ``controller.tau_max``.
     ``gains``: the config's [controller] gains, given to a ``law_fn`` (None for a :class:`Law`)."""
 
     vessel: VesselParams        # 23 scalars (docs/MODEL.md §1)
@@ -51,7 +51,7 @@ class LawContext(NamedTuple):
 class ControllerParams(NamedTuple):
     """The ``[controller]`` values every law runs under (leaves of ``Params.control``):
     ``tau_max`` is ``ctx.tau_max``; a user law's metrics take the region potential P from
-    ``kp`` (docs/MODEL.md §10) and its fast-mode diagnostic (R15) the reference velocity of
+    ``kp`` (docs/MODEL.md §10) and its fast-mode diagnostic the reference velocity of
     Eq. 12 from ``kp`` and ``eps`` (RC and NTTC use their own gains for both)."""
 
     kp: jnp.ndarray       # (3,)

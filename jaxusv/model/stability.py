@@ -2,8 +2,8 @@
 
 Near the target the closed-loop velocity error obeys m_ii r_e' = -beta_i r_e, a real
 eigenvalue -beta_i/m_ii per axis.  RK4 is stable for lambda dt < 2.78 on the negative real
-axis (R12); a law held over a sample period T (zero-order hold) is stable for
-lambda T < 2 (R13).  These are the only places the bounds and the inertias are computed:
+axis; a law held over a sample period T (zero-order hold) is stable for
+lambda T < 2.  These are the only places the bounds and the inertias are computed:
 config validation, Monte Carlo and tuning call them.
 
 During the approach the saturated continuous law has a second, fast mode (R15): a weakly
@@ -19,13 +19,13 @@ import numpy as np
 
 from . import vessel as vs
 
-#: RK4's stability interval on the negative real axis is about (-2.785, 0); stated as 2.78 (R12).
+#: RK4's stability interval on the negative real axis is about (-2.785, 0); stated as 2.78.
 RK4_STABILITY_BOUND = 2.78
-#: RK4's stability interval on the imaginary axis is (-2 sqrt 2, 2 sqrt 2) i (R15).
+#: RK4's stability interval on the imaginary axis is (-2 sqrt 2, 2 sqrt 2) i.
 RK4_IMAGINARY_BOUND = 2.0 * 2.0**0.5
-#: Angular frequency of the fast mode per unit |nu_re| (1/m): 2.7-3.7 measured, the upper end (R15).
+#: Angular frequency of the fast mode per unit |nu_re| (1/m): 2.7-3.7 measured, the upper end.
 FAST_MODE_PER_NU_RE = 3.7
-#: A zero-order-hold loop is refused when max beta_i/m_ii * period >= 2 (R13).
+#: A zero-order-hold loop is refused when max beta_i/m_ii * period >= 2.
 SAMPLED_STABILITY_BOUND = 2.0
 
 
@@ -52,12 +52,12 @@ def rate(beta, m_ii) -> float:
 
 
 def max_dt(beta, m_ii) -> float:
-    """Largest RK4 step (s) that keeps every axis of the velocity loop stable (R12)."""
+    """Largest RK4 step (s) that keeps every axis of the velocity loop stable."""
     return RK4_STABILITY_BOUND / rate(beta, m_ii)
 
 
 def max_period(beta, m_ii) -> float:
-    """Largest sample period (s) of a held law that keeps the velocity loop stable (R13)."""
+    """Largest sample period (s) of a held law that keeps the velocity loop stable."""
     return SAMPLED_STABILITY_BOUND / rate(beta, m_ii)
 
 
@@ -70,21 +70,21 @@ def beta_bound(m_ii, dt: float, period: Optional[float] = None) -> np.ndarray:
 
 
 def min_lag(dt: float) -> float:
-    """Smallest actuator time constant (s) RK4 at step dt integrates stably (pole -1/T, R12)."""
+    """Smallest actuator time constant (s) RK4 at step dt integrates stably (its pole -1/T)."""
     return dt / RK4_STABILITY_BOUND
 
 
 def fast_mode_rate(nu_re_max) -> float:
-    """|lambda| (1/s) of the fast oscillatory mode at the largest |nu_re| of a run (R15)."""
+    """|lambda| (1/s) of the fast oscillatory mode at the largest |nu_re| of a run."""
     return FAST_MODE_PER_NU_RE * float(nu_re_max)
 
 
 def fast_mode_ratio(dt: float, nu_re_max) -> float:
     """dt 3.7 max|nu_re| over RK4's imaginary-axis bound: > 1 means fixed-step RK4 at ``dt``
-    cannot follow the fast mode and the input metrics depend on dt (R15)."""
+    cannot follow the fast mode and the input metrics depend on dt."""
     return dt * fast_mode_rate(nu_re_max) / RK4_IMAGINARY_BOUND
 
 
 def max_dt_fast_mode(nu_re_max) -> float:
-    """Largest RK4 step (s) that resolves the fast mode at |nu_re| = ``nu_re_max`` (R15)."""
+    """Largest RK4 step (s) that resolves the fast mode at |nu_re| = ``nu_re_max``."""
     return RK4_IMAGINARY_BOUND / fast_mode_rate(nu_re_max)

@@ -38,7 +38,7 @@ class TrajectoryParams(NamedTuple):
 
 @jax.custom_jvp
 def los_angle(dy, dx):
-    """atan2(dy, dx) whose derivative guards the squared distance (R4)."""
+    """atan2(dy, dx) whose derivative guards the squared distance (docs/MODEL.md §3)."""
     return atan2(dy, dx)
 
 

@@ -1,5 +1,5 @@
-"""Convergence of the input metrics: the status every report carries (R15), and the
-step-size study behind ``jaxusv convergence`` (R13, R15).
+"""Convergence of the input metrics: the status every report carries, and the
+step-size study behind ``jaxusv convergence`` (docs/MODEL.md §7).
 
 The study reruns a config with fixed-step RK4 at dt, dt/2, dt/4, ... (or at given
 steps) and, in continuous mode, with the adaptive integrator, and reports how the
@@ -47,7 +47,7 @@ def status(s: Settings, metrics: Mapping, estimated_error: Optional[float] = Non
     * fixed-step continuous mode: ``not converged`` when dt 3.7 max|nu_re| exceeds RK4's
       imaginary-axis bound (:func:`jaxusv.model.stability.fast_mode_ratio`), else
       ``not checked``;
-    * sampled mode: ``not checked`` (RK4 of the held law; R13 measured it converged).
+    * sampled mode: ``not checked`` (RK4 of the held law, whose fixed steps converge).
     """
     m = metrics._asdict() if hasattr(metrics, "_asdict") else metrics
     out = {"integrator": s.integrator.name, "dt": s.dt, "estimated_error": estimated_error}
@@ -121,7 +121,7 @@ def _paired_change(a: dict, b: dict) -> dict:
     return out
 
 
-#: The ladder of R15's study: the default step down to where RK4 follows the fast mode.
+#: The ladder of the fast-mode study: the default step down to where RK4 follows the fast mode.
 R15_DTS = (5e-3, 1e-3, 1e-4, 1e-5, 5e-6, 2.5e-6)
 
 

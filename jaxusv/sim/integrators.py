@@ -1,4 +1,4 @@
-"""Integrators as values (R15): :class:`RK4` (fixed steps of dt) and :class:`Adaptive`
+"""Integrators as values: :class:`RK4` (fixed steps of dt) and :class:`Adaptive`
 (an embedded pair with error control inside each wave-hold interval, :mod:`jaxusv.sim.adaptive`).
 
 A config's ``simulation.integrator`` (``"auto"`` included) is resolved once, by

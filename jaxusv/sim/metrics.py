@@ -1,7 +1,7 @@
 """Per-trajectory metrics accumulated at every integration step (docs/MODEL.md §10).
 
 Fixed step (:func:`accumulate`): sums over the steps k = 0..N-1, divided by N.
-Adaptive (:func:`accumulate_span`, R15): the same fields hold integrals over time --
+Adaptive (:func:`accumulate_span`): the same fields hold integrals over time --
 ``int tau^2 dt`` and ``int P dt`` from the integrator's quadrature, time inside and on
 the boundary as sums of substep lengths -- and :func:`finalise` divides by t_final.
 """
@@ -49,7 +49,7 @@ class Metrics(NamedTuple):
     left_after_entry: jnp.ndarray               # () bool: outside at some step after first entry
     in_region_fraction_after_entry: jnp.ndarray  # (); NaN if never inside
     mean_potential: jnp.ndarray                  # () mean_k P(delta_eta_L), the tuning's region term
-    # integration (R15): fixed step N, 0, 0
+    # integration counts: fixed step N, 0, 0
     steps_accepted: jnp.ndarray    # () int
     steps_rejected: jnp.ndarray    # () int
     intervals_capped: jnp.ndarray  # () int, hold intervals the adaptive loop left unfinished
@@ -65,7 +65,7 @@ def init_accumulator(dtype, timed: bool = False) -> Accumulator:
 
 
 def observe_reference(acc: Accumulator, nu_re) -> Accumulator:
-    """Track max |nu_re| (Euclidean norm of the 3 components) at a step start (R15).  A
+    """Track max |nu_re| (Euclidean norm of the 3 components) at a step start.  A
     diagnostic: no derivative (sqrt at 0 would put 0 * inf into a reverse pass)."""
     norm = jnp.sqrt(sum(jax.lax.stop_gradient(x) ** 2 for x in nu_re))
     return acc._replace(max_nu_re=jnp.maximum(acc.max_nu_re, norm))

@@ -1,5 +1,5 @@
 """Closed-loop rollout: fixed-step RK4 or, in continuous mode, error-controlled substeps
-inside each step (R15, :mod:`jaxusv.sim.adaptive`) under ``lax.scan``, with metrics
+inside each step (:mod:`jaxusv.sim.adaptive`) under ``lax.scan``, with metrics
 accumulated at every step (docs/MODEL.md §7, §10).
 
 ``rollout(settings, params, key)`` simulates one trajectory.  It is pure: batch it
@@ -113,7 +113,7 @@ class Settings:
 
 
 def integration(cfg) -> dict:
-    """The :class:`Settings` fields set by a config's ``[simulation]`` integrator keys (R15):
+    """The :class:`Settings` fields set by a config's ``[simulation]`` integrator keys:
     the integrator object of :meth:`jaxusv.config.Config.integrator`."""
     return {"integrator": cfg.integrator()}
 
@@ -189,7 +189,7 @@ def _law(s: Settings, p: Params, t, plant: Plant) -> lw.LawOutput:
 
 
 def _measure(s: Settings, p: Params):
-    """The kp and eps the metrics' potential P and the fast-mode reference velocity (R15) use:
+    """The kp and eps the metrics' potential P and the fast-mode reference velocity use:
     the gains of a built-in law or a ``law_fn`` (the config's), the [controller] values for a user law."""
     return p.gains if s.law.origin in ("builtin", "law_fn") else p.control
 

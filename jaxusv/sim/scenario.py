@@ -113,7 +113,7 @@ def check_size(s: Settings, n_trajectories: int = 1, where: str = "simulation.re
 
 
 def gains(cfg: Config) -> Gains:
-    """The controller gains of a config as float64 NumPy leaves (K_s resolved, R7)."""
+    """The controller gains of a config as float64 NumPy leaves (K_s resolved: unset means its lower bound)."""
     return laws.config_gains(cfg)
 
 

@@ -15,7 +15,7 @@ from .scenario import build, check_size
 
 
 def trajectory_key(seed: int, index):
-    """The wave-noise key of trajectory ``index`` of a run seeded ``seed`` (R11):
+    """The wave-noise key of trajectory ``index`` of a run seeded ``seed`` (docs/MODEL.md §6):
     ``fold_in(key(seed), index)``, so it does not depend on batching."""
     return jax.random.fold_in(jax.random.key(seed), index)
 
