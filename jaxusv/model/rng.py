@@ -73,14 +73,18 @@ def normals(key, index, n: int, dtype=jnp.float64) -> tuple:
         raise ValueError(f"n must be even, got {n}")
     k0, k1 = key_words(key)
     i = jnp.asarray(index).astype(jnp.uint32)
+    # Every hash of the draw at once, counters (i, 0..m-1) as one (m,) array: one copy of the
+    # rounds in the program, not one per hash (the same bits).
+    wide = jnp.dtype(dtype) == jnp.float64
+    m = n if wide else n // 2
+    hx, hy = threefry2x32(k0, k1, jnp.full((m,), i, jnp.uint32), jnp.arange(m, dtype=jnp.uint32))
     out = []
     for j in range(n // 2):
-        if jnp.dtype(dtype) == jnp.float64:
-            a, b = threefry2x32(k0, k1, i, np.uint32(2 * j))
-            c, d = threefry2x32(k0, k1, i, np.uint32(2 * j + 1))
+        if wide:
+            a, b, c, d = hx[2 * j], hy[2 * j], hx[2 * j + 1], hy[2 * j + 1]
             u1, u2 = 1.0 - _uniform53(a, b, dtype), _uniform53(c, d, dtype)
         else:
-            a, b = threefry2x32(k0, k1, i, np.uint32(j))
+            a, b = hx[j], hy[j]
             scale = np.float32(2.0 ** -24)
             u1 = 1.0 - (a >> np.uint32(8)).astype(dtype) * scale
             u2 = (b >> np.uint32(8)).astype(dtype) * scale

@@ -168,7 +168,9 @@ def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Step
     lane).  The loop also stops when the step falls below 1e-12 dt (no progress; counted
     as capped).  An attempt whose error norm or integrals are not finite is rejected; if the
     loop stops short after one, the returned state is NaN (a diverged trajectory for the
-    caller, as under RK4).  Returns (x(t0 + dt), stepper, acc, tries)."""
+    caller, as under RK4).  Returns (x(t0 + dt), stepper, acc, tries, f's aux at (t0, x)):
+    the last is the interval's first stage, which the caller records instead of evaluating
+    f there once more."""
     dtype = jnp.result_type(t0)
     dt = jnp.asarray(dt, dtype)
     inv_k = 1.0 / tab.k
@@ -218,4 +220,4 @@ def interval(tab: Tableau, ctl: Controller, f, accumulate, t0, dt, x, step: Step
     # divergence check sees it (as it sees RK4's) and freezes the trajectory at x(t0).
     failed = ~out.done & ~out.finite
     x_out = jax.tree_util.tree_map(lambda v: jnp.where(failed, jnp.asarray(jnp.nan, v.dtype), v), out.x)
-    return x_out, step, out.acc, out.tries
+    return x_out, step, out.acc, out.tries, aux1

@@ -294,12 +294,12 @@ def _interval(s: Settings, p: Params, t, state: State, tau_wave, acc, differenti
     def add(a, tt, h, aux, integrals):
         return mt.accumulate_span(a, p.region, tt, h, aux[0], aux[1], *integrals)
 
-    plant, stepper, acc, tries = adaptive.interval(s.integrator.tableau, s.integrator.controller, f, add, t, s.dt,
-                                                   state.plant, state.stepper, acc, differentiable,
-                                                   skip=state.diverged)
+    plant, stepper, acc, tries, aux = adaptive.interval(s.integrator.tableau, s.integrator.controller, f, add, t,
+                                                        s.dt, state.plant, state.stepper, acc, differentiable,
+                                                        skip=state.diverged)
     # A vmapped while loop runs until its slowest lane is done: that is what the batch pays.
     lock = jax.lax.pmax(tries, s.lane_axis) if s.lane_axis else tries
-    return plant, stepper._replace(lockstep=stepper.lockstep + lock), acc
+    return plant, stepper._replace(lockstep=stepper.lockstep + lock), acc, aux[:2]
 
 
 def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State, acc: mt.Accumulator,
@@ -313,7 +313,7 @@ def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State
                                    state.plant.nu)
         acc = mt.observe_reference(acc, nu_re)
     if s.adaptive:
-        plant, stepper, acc = _interval(s, p, t, state, tau_wave, acc, differentiable)
+        plant, stepper, acc, (tau_k, d_k) = _interval(s, p, t, state, tau_wave, acc, differentiable)
     else:
         # Continuous mode: the first RK4 stage is the law at x_k, so it also gives tau_k.
         plant, (tau_k, d_k) = s.integrator.step(lambda tt, x: _vector_field(s, p, tt, x, tau_wave, held), t,
@@ -336,25 +336,33 @@ def _step(s: Settings, p: Params, wave_model: wv.WaveModel, key, k, state: State
     diverged = state.diverged | bad
     # Freeze a diverged trajectory at its last good state so no NaN spreads.
     plant = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), plant, state.plant)
-    return _hold(s, p, k + 1, state._replace(plant=plant, wave=wave, diverged=diverged, stepper=stepper)), acc
+    new = _hold(s, p, k + 1, state._replace(plant=plant, wave=wave, diverged=diverged, stepper=stepper))
+    return new, acc, (tau_k, d_k)
 
 
-def _sample(s: Settings, p: Params, k, state: State) -> Record:
-    tau, d = _observe(s, p, k, state)
+def _sample(s: Settings, p: Params, k, state: State, observed=None) -> Record:
+    """The record at step k: ``observed`` = (tau_k, delta_eta_k) as the step computed them,
+    or None to evaluate them here (the final state, which no step starts from)."""
+    tau, d = _observe(s, p, k, state) if observed is None else observed
     pl = state.plant
     return Record(_time(s, k), *(vec.stack(x) for x in (pl.eta, pl.nu, tau, d)), lw.flat(pl.theta_hat, s.dtype))
 
 
 def _run_steps(s, p, wave_model, key, k0, n, carry, checkpoint=False):
     """Steps k0 .. k0+n-1; the wave noise is drawn inside each step (jaxusv.model.rng).
-    ``checkpoint``: rematerialise each step (and, adaptive, differentiate the bounded loop)."""
+    ``checkpoint``: rematerialise each step (and, adaptive, differentiate the bounded loop).
+    Returns (carry, (tau_k0, delta_eta_k0)): the first step's observation of its start,
+    which the record takes instead of evaluating the law there once more."""
     def body(c, k):
-        return _step(s, p, wave_model, key, k, *c, differentiable=bool(checkpoint)), None
+        state, acc, obs = _step(s, p, wave_model, key, k, *c, differentiable=bool(checkpoint))
+        return (state, acc), obs if s.record else None
 
     if checkpoint:
         body = jax.checkpoint(body)
-    carry, _ = jax.lax.scan(body, carry, k0 + jnp.arange(n))
-    return carry
+    if n == 0:  # not traced at all: a smaller program to compile
+        return carry, None
+    carry, obs = jax.lax.scan(body, carry, k0 + jnp.arange(n))
+    return carry, jax.tree_util.tree_map(lambda v: v[0], obs)
 
 
 CHECKPOINT_MODES = (False, True, "blocks", "steps")
@@ -412,26 +420,33 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
     n_chunks, tail = divmod(s.n_steps - n_blocks * B, g)
 
     def chunk(c, k0):
-        rec = _sample(s, p, k0, c[0]) if s.record else None
-        return _run_steps(s, p, wave_model, key, k0, g, c, checkpoint=steps), rec
+        out, obs = _run_steps(s, p, wave_model, key, k0, g, c, checkpoint=steps)
+        return out, _sample(s, p, k0, c[0], obs) if s.record else None
 
     def block(c, b):
         return jax.lax.scan(chunk, c, b * B + g * jnp.arange(B // g))
 
     if blocks:
         block = jax.checkpoint(block)
-    carry, recs = jax.lax.scan(block, (state, acc), jnp.arange(n_blocks))
-    carry, recs_tail = jax.lax.scan(chunk, carry, n_blocks * B + g * jnp.arange(n_chunks))
-    state, acc = _run_steps(s, p, wave_model, key, s.n_steps - tail, tail, carry, checkpoint=steps)
+    # Scans of no steps are left out (not traced: a smaller program).
+    carry, recs = (state, acc), []
+    if n_blocks:
+        carry, rb = jax.lax.scan(block, carry, jnp.arange(n_blocks))
+        flat = lambda r: r.reshape((r.shape[0] * r.shape[1],) + r.shape[2:])  # explicit: a stateless law records (n, 0)
+        recs.append(jax.tree_util.tree_map(flat, rb))
+    if n_chunks:
+        carry, rc = jax.lax.scan(chunk, carry, n_blocks * B + g * jnp.arange(n_chunks))
+        recs.append(rc)
+    (state, acc), _ = _run_steps(s, p, wave_model, key, s.n_steps - tail, tail, carry, checkpoint=steps)
 
     record = None
     if s.record:
-        flat = lambda r: r.reshape((r.shape[0] * r.shape[1],) + r.shape[2:])  # explicit: a stateless law records (n, 0)
-        recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([flat(a), b])[:: R // g], recs, recs_tail)
         # The last sample is the final state x_N; it stands for k = (N // R) R (= N when R divides N).
-        recs = jax.tree_util.tree_map(lambda r: r[: s.n_samples - 1], recs)
         last = _sample(s, p, jnp.asarray((s.n_samples - 1) * R), state)
-        record = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
+        record = jax.tree_util.tree_map(lambda *r: jnp.concatenate(r)[:: R // g][: s.n_samples - 1],
+                                        *recs) if recs else None
+        record = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), record, last) if recs else \
+            jax.tree_util.tree_map(lambda b: b[None], last)
     t_N = _time(s, jnp.asarray(s.n_steps))
     d_N = _delta_eta(s, p, t_N, state.plant.eta)
     if s.adaptive:
