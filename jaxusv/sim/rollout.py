@@ -351,18 +351,21 @@ def _sample(s: Settings, p: Params, k, state: State, observed=None) -> Record:
 def _run_steps(s, p, wave_model, key, k0, n, carry, checkpoint=False):
     """Steps k0 .. k0+n-1; the wave noise is drawn inside each step (jaxusv.model.rng).
     ``checkpoint``: rematerialise each step (and, adaptive, differentiate the bounded loop).
-    Returns (carry, (tau_k0, delta_eta_k0)): the first step's observation of its start,
-    which the record takes instead of evaluating the law there once more."""
+    Returns (carry, (tau_k0, delta_eta_k0) or None): adaptive and recording, the first
+    step's observation of its start, which the record takes instead of evaluating the law
+    there once more."""
     def body(c, k):
         state, acc, obs = _step(s, p, wave_model, key, k, *c, differentiable=bool(checkpoint))
-        return (state, acc), obs if s.record else None
+        # Adaptive: the interval's first stage, a second copy of the law saved.  RK4 evaluates
+        # the law four times a step anyway; writing its first stage out each step cost more.
+        return (state, acc), obs if s.record and s.adaptive else None
 
     if checkpoint:
         body = jax.checkpoint(body)
     if n == 0:  # not traced at all: a smaller program to compile
         return carry, None
     carry, obs = jax.lax.scan(body, carry, k0 + jnp.arange(n))
-    return carry, jax.tree_util.tree_map(lambda v: v[0], obs)
+    return carry, None if obs is None else jax.tree_util.tree_map(lambda v: v[0], obs)
 
 
 CHECKPOINT_MODES = (False, True, "blocks", "steps")
