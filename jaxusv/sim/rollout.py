@@ -446,10 +446,8 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
     if s.record:
         # The last sample is the final state x_N; it stands for k = (N // R) R (= N when R divides N).
         last = _sample(s, p, jnp.asarray((s.n_samples - 1) * R), state)
-        record = jax.tree_util.tree_map(lambda *r: jnp.concatenate(r)[:: R // g][: s.n_samples - 1],
-                                        *recs) if recs else None
-        record = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), record, last) if recs else \
-            jax.tree_util.tree_map(lambda b: b[None], last)
+        grid = [jax.tree_util.tree_map(lambda *r: jnp.concatenate(r)[:: R // g][: s.n_samples - 1], *recs)] if recs else []
+        record = jax.tree_util.tree_map(lambda *r: jnp.concatenate(r), *grid, jax.tree_util.tree_map(lambda b: b[None], last))
     t_N = _time(s, jnp.asarray(s.n_steps))
     d_N = _delta_eta(s, p, t_N, state.plant.eta)
     if s.adaptive:
