@@ -4,7 +4,7 @@ from __future__ import annotations
 from .. import io
 from ..config import ConfigError
 from ..io import write_json
-from ..sim.convergence import R15_DTS, format_study, study
+from ..sim.convergence import FINE_STEP_DTS, format_study, study
 from .common import add_config_arguments, load
 
 #: dt / 2^(levels - 1) multiplies the step count by 2^(levels - 1): 2048x at 12.
@@ -37,7 +37,7 @@ def cmd_convergence(args) -> int:
     if args.json is not None:
         io.write_target(args.json)  # a FIFO, a device, a directory or "" is refused before the study runs
     cfg = load(args)
-    dts = R15_DTS if args.fine_steps else args.dt
+    dts = FINE_STEP_DTS if args.fine_steps else args.dt
     result = study(cfg, levels=args.levels, progress=not args.quiet, dts=dts,
                    adaptive=True if (args.fine_steps or args.adaptive) else None, seeds=args.seeds)
     print(format_study(result))

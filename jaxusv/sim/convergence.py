@@ -73,7 +73,7 @@ def status(s: Settings, metrics: Mapping, estimated_error: Optional[float] = Non
         else:
             out.update(status=NOT_CHECKED, reason="fixed-step RK4 within the fast-mode bound; error not estimated")
     else:
-        out.update(status=NOT_CHECKED, reason="sampled mode: fixed-step RK4 of the held law (R13)")
+        out.update(status=NOT_CHECKED, reason="sampled mode: fixed-step RK4 of the law held between samples")
     if estimated_error is not None and out["status"] != CONVERGED:
         out["reason"] += f"; estimated error {estimated_error:.2g}"
     return out
@@ -122,7 +122,7 @@ def _paired_change(a: dict, b: dict) -> dict:
 
 
 #: The ladder of the fast-mode study: the default step down to where RK4 follows the fast mode.
-R15_DTS = (5e-3, 1e-3, 1e-4, 1e-5, 5e-6, 2.5e-6)
+FINE_STEP_DTS = (5e-3, 1e-3, 1e-4, 1e-5, 5e-6, 2.5e-6)
 
 
 #: Bytes a vmapped batch holds per trajectory, in units of its scan carry: the carry in and
@@ -147,7 +147,7 @@ def study(cfg: Config, levels: int = 4, progress: bool = False, dts: Optional[Se
     """{'levels': [{label, dt, integrator, status, metrics...}], 'changes': [...], 'adaptive': row or None}.
 
     Fixed steps dt / 2^j (j < levels), or ``dts`` (each dividing ``simulation.dt``, which is
-    the wave-hold interval; e.g. :data:`R15_DTS`).  ``adaptive`` (continuous mode only;
+    the wave-hold interval; e.g. :data:`FINE_STEP_DTS`).  ``adaptive`` (continuous mode only;
     default: when the config's ``simulation.integrator`` is ``"adaptive"``) adds the
     error-controlled run with the config's tolerances; each fixed level then carries its
     relative difference from it (``rel_to_adaptive``).  ``seeds`` > 1: Monte Carlo means over

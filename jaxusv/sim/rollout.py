@@ -105,7 +105,7 @@ class Settings:
         if not isinstance(self.integrator, (RK4, Adaptive)):
             raise TypeError(f"integrator: expected RK4() or Adaptive(...), got {self.integrator!r}")
         if self.adaptive and self.sampling != "continuous":
-            raise ValueError("integrator: a sampled law is held over its period, which RK4 integrates (R13); "
+            raise ValueError("integrator: a sampled law is held over its period, stepped by fixed-step RK4; "
                              "use RK4() in sampled mode")
 
     def eta0_fn(self):
