@@ -1,11 +1,19 @@
 """Shared fixtures.  JIT compilation dominates small tests: tests reuse a few
 Settings so ``jaxusv.sim.simulate.run_one``'s cache serves them (Settings hash by value)."""
+import atexit
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# command-line runs in subprocesses share compiled kernels within a test session, not with the user's cache
-os.environ.setdefault("JAXUSV_COMPILATION_CACHE", tempfile.mkdtemp(prefix="jaxusv-test-cache-"))
+# One persistent compilation cache per test session, not the user's: the process that starts
+# first (pytest, or xdist's controller) makes it, and the xdist workers and the command-line
+# runs in subprocesses inherit it through the environment, so a kernel compiled once in the
+# session is loaded, not compiled, everywhere else.
+if "JAXUSV_COMPILATION_CACHE" not in os.environ:
+    os.environ["JAXUSV_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jaxusv-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAXUSV_COMPILATION_CACHE"], ignore_errors=True)
+CACHE = os.environ["JAXUSV_COMPILATION_CACHE"]
 
 from jaxusv import xla_flags  # noqa: E402
 
@@ -14,6 +22,9 @@ xla_flags.apply()  # what the command line sets, before JAX starts its backend
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+if CACHE.strip().lower() not in ("", "off", "0", "no", "false"):  # the test processes use it too
+    jax.config.update("jax_compilation_cache_dir", CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 import pytest  # noqa: E402
 
@@ -30,3 +41,17 @@ SHORT = {"simulation.t_final": 2.0, "simulation.record_every": 10, "simulation.i
 @pytest.fixture(scope="session")
 def paper_waves_path():
     return os.path.join(SWEEPS, "paper_waves.toml")
+
+
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist (``--dist loadgroup``, in pyproject.toml), the tests that read one of
+    their module's module- or session-scoped fixtures (a run or a build they all inspect) go
+    to one worker, so the fixture is made once; every other test is dealt out on its own."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    for item in items:
+        module = getattr(item, "module", None)
+        defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+        if module is not None and any(d.scope != "function" and d.func.__module__ == module.__name__
+                                      for name in item.fixturenames for d in defs.get(name, ())):
+            item.add_marker(pytest.mark.xdist_group(module.__name__))
