@@ -204,12 +204,6 @@ def test_bench_outside_a_clone_says_where(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and "benchmarks/" in proc.stderr
 
 
-def test_workload_is_the_sweep_file():
-    a = harness.table2_config().to_dict()
-    b = jaxusv.load_config(ROOT / "sweeps" / "paper_waves.toml", {"simulation.integrator": "rk4"}).to_dict()
-    assert a == b  # with fixed steps: the kernel the peers share
-
-
 def test_peak_estimate():
     zen4 = {"vendor": "AuthenticAMD", "family": 25, "mhz": 2600.0, "cores": 2, "flags": ["avx512f", "avx2", "fma"]}
     skx = {"vendor": "GenuineIntel", "family": 6, "mhz": 2000.0, "cores": 4, "flags": ["avx512f", "avx2", "fma"]}

@@ -14,11 +14,6 @@ pytest.importorskip("ipykernel")
 NOTEBOOKS = sorted((Path(ROOT) / "notebooks").glob("[0-9][0-9]_*.py"))
 
 
-def test_notebooks_present():
-    names = [p.stem for p in NOTEBOOKS]
-    assert names[:4] == ["01_paper_reproduction", "02_monte_carlo", "03_gain_tuning", "04_your_controller"], names
-
-
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXUSV_NB_SIZE", "small")

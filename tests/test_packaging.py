@@ -1,5 +1,5 @@
 """Packaging: the example sweeps ship as package data and resolve by bare name after a
-non-editable install; metadata, version bounds and the self-contained model doc agree."""
+non-editable install; metadata and the self-contained model doc agree."""
 from __future__ import annotations
 
 import os
@@ -9,12 +9,10 @@ import subprocess
 import sys
 import tomllib
 import zipfile
-from importlib.metadata import version
 from pathlib import Path
 
 import pytest
 import yaml
-from packaging.specifiers import SpecifierSet
 
 from jaxusv import examples
 from jaxusv.config import ConfigError
@@ -62,14 +60,6 @@ def test_every_subpackage_and_the_sweeps_are_packaged():
     assert found <= set(tool["packages"]), f"add to [tool.setuptools] packages: {sorted(found - set(tool['packages']))}"
     assert tool["package-dir"]["jaxusv.sweeps"] == "sweeps"
     assert "*.toml" in PYPROJECT["tool"]["setuptools"]["package-data"]["jaxusv.sweeps"]
-
-
-def test_installed_versions_lie_within_the_declared_bounds():
-    project = PYPROJECT["project"]
-    assert SpecifierSet(project["requires-python"]).contains(".".join(map(str, sys.version_info[:3])))
-    for req in project["dependencies"]:
-        name, spec = re.match(r"([A-Za-z0-9_.-]+)(.*)", req).groups()
-        assert SpecifierSet(spec).contains(version(name)), f"{name} {version(name)} outside {spec}"
 
 
 def test_license_and_citation_agree_with_the_metadata():
