@@ -43,12 +43,21 @@ def paper_waves_path():
     return os.path.join(SWEEPS, "paper_waves.toml")
 
 
+#: The modules that compile the most, dealt out first by the xdist workers (the tests dealt
+#: out last decide when the run ends).
+HEAVY_FIRST = ("test_user_law", "test_tuning", "test_notebooks", "test_gradients")
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (``--dist loadgroup``, in pyproject.toml), the tests that read one of
     their module's module- or session-scoped fixtures (a run or a build they all inspect) go
-    to one worker, so the fixture is made once; every other test is dealt out on its own."""
+    to one worker, so the fixture is made once; every other test is dealt out on its own,
+    those of :data:`HEAVY_FIRST` first."""
     if not config.pluginmanager.hasplugin("xdist"):
         return
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # every worker collects the same order
+        rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+        items.sort(key=lambda it: rank.get(getattr(getattr(it, "module", None), "__name__", ""), len(rank)))
     for item in items:
         module = getattr(item, "module", None)
         defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
