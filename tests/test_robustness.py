@@ -19,6 +19,7 @@ import subprocess
 import sys
 import typing
 import zipfile
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -639,9 +640,10 @@ def test_plot_refuses_an_out_that_is_not_a_directory(mc_run, tmp_path, capsys):
 # the command line's small faults ----------------------------------------------
 
 @pytest.mark.parametrize("content", [b"", b"garbage", b"\xff\xfe", b"-5", b"12 34"])
-def test_a_lock_file_without_a_pid_says_what_it_is(tmp_path, capsys, content):
+def test_a_lock_file_without_a_pid_says_what_it_is(tmp_path, capsys, monkeypatch, content):
     """An empty or garbage lock blocked every run, --force included, as "another run is writing"."""
-    out = tmp_path / "out"
+    monkeypatch.chdir(tmp_path)  # a short --out: the message names it three times within its 400 characters
+    out = Path("out")
     out.mkdir()
     (out / io.LOCK).write_bytes(content)
     for force in ([], ["--force"]):
