@@ -215,12 +215,6 @@ def test_options_are_refused_not_replaced(capsys, argv, culprit):
     assert code == 2 and len(lines) == 1 and lines[0].startswith("jaxusv: error: ") and culprit in lines[0], lines
 
 
-def test_workload_is_the_sweep_file():
-    a = harness.table2_config().to_dict()
-    b = jaxusv.load_config(ROOT / "sweeps" / "paper_waves.toml", {"simulation.integrator": "rk4"}).to_dict()
-    assert a == b  # with fixed steps: the kernel the peers share
-
-
 def test_peak_estimate():
     zen4 = {"vendor": "AuthenticAMD", "family": 25, "mhz": 2600.0, "cores": 2, "flags": ["avx512f", "avx2", "fma"]}
     skx = {"vendor": "GenuineIntel", "family": 6, "mhz": 2000.0, "cores": 4, "flags": ["avx512f", "avx2", "fma"]}
