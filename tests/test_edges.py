@@ -58,3 +58,16 @@ def test_an_unknown_section_is_refused_naming_it():
             jaxusv.load_config(source)
         name = next(iter(source))
         assert str(e.value).startswith(f"[{name}]: unknown section; allowed sections: ") and "montecarlo, tuning" in str(e.value)
+
+
+def test_a_long_error_line_keeps_its_head_and_its_remedy():
+    """The command line cuts a long message in the middle, so the culprit (head) and the
+    remedy (tail) both survive."""
+    from jaxusv.cli import _one_line
+
+    message = "out.lock: a lock file without a pid " + "x" * 600 + " remove it: rm /some/long/path/out.lock"
+    line = _one_line(message)
+    assert line.startswith("out.lock: a lock file without a pid")
+    assert line.endswith("remove it: rm /some/long/path/out.lock")
+    assert f"({len(message)} characters)" in line and len(line) < 460
+    assert _one_line("short\n  message") == "short message"

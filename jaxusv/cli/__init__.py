@@ -130,9 +130,13 @@ def _warning_line(message, category, filename, lineno, line=None) -> str:
 
 
 def _one_line(message: str, limit: int = 400) -> str:
-    """An error message as one line, a value echoed in it cut to a readable length."""
+    """An error message as one line, a value echoed in it cut to a readable length.  The cut is
+    in the middle: the head names the culprit and the tail holds the remedy (e.g. "remove it: rm ...")."""
     message = " ".join(message.split())
-    return message if len(message) <= limit else message[:limit] + f"... ({len(message)} characters)"
+    if len(message) <= limit:
+        return message
+    tail = limit * 2 // 5
+    return f"{message[:limit - tail]} ... ({len(message)} characters) ... {message[-tail:]}"
 
 
 __all__ = ["main", "run", "parser", "handler", "TABLE", "EXIT_INPUT", "CACHE_ENV", "cache_dir", "use_compilation_cache"]
