@@ -5,17 +5,12 @@ from .. import montecarlo as mc
 from ..config import ConfigError, parse_assignments
 from ..sections import SECTIONS, load_config
 from ..montecarlo import distributed
+from .common import add_run_arguments
 
 
 def add_arguments(p) -> None:
-    p.add_argument("config", nargs="?", help="TOML run definition with a [montecarlo] section "
-                   "(optional with --resume: the run directory holds its config)")
-    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a config key, e.g. --set montecarlo.seeds=256 (repeatable)")
-    p.add_argument("--out", help="output directory of a new run")
-    p.add_argument("--resume", metavar="DIR", help="finish an interrupted run: compute only its missing chunks")
-    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or table")
+    add_run_arguments(p, "montecarlo", "montecarlo.seeds=256",
+                      "finish an interrupted run: compute only its missing chunks", "no progress bar or table")
     g = p.add_argument_group("several processes / hosts (jax.distributed)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
     g.add_argument("--num-processes", type=int, help="number of processes")

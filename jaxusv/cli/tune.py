@@ -11,17 +11,12 @@ from .. import tuning as tu
 from ..config import ConfigError, parse_assignments
 from ..sections import load_config
 from ..tuning.checkpoint import recorded_config
+from .common import add_run_arguments
 
 
 def add_arguments(p) -> None:
-    p.add_argument("config", nargs="?", help="TOML run definition with a [tuning] section "
-                   "(optional with --resume: the run directory holds its config)")
-    p.add_argument("--set", dest="changes", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a config key, e.g. --set tuning.iterations=50 (repeatable)")
-    p.add_argument("--out", help="output directory of a new run")
-    p.add_argument("--resume", metavar="DIR", help="continue an interrupted run from its last checkpoint")
-    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out directory")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or report")
+    add_run_arguments(p, "tuning", "tuning.iterations=50",
+                      "continue an interrupted run from its last checkpoint", "no progress bar or report")
 
 
 def _num(x, spec: str) -> str:
