@@ -1,8 +1,10 @@
 """sin/cos and atan2 that vectorise on CPU, for the step loop.
 
-The polynomial versions are chosen by backend (``lax.platform_dependent``, decided when
-XLA lowers for a platform), not by dtype alone: on CPU float64 uses them, elsewhere
-and in float32 the library functions are used.
+The polynomial versions are chosen when the function is traced, by JAX's default
+backend: on CPU float64 uses them, elsewhere and in float32 the library functions are
+used.  (``lax.platform_dependent`` would defer the choice to lowering, but it puts a
+``cond`` with both branches at every call into the traced program -- thousands in a
+rollout -- which makes tracing, reverse mode above all, and compiling markedly slower.)
 
 XLA's CPU backend evaluates float64 ``sin``, ``cos`` and ``atan2`` one element at a
 time, each at tens of times the cost of a multiply-add, so in the rollout's step they
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
 
 # pi/2 in three parts (fdlibm's pio2_1, pio2_2, pio2_3): the first has 33 bits, so
@@ -39,6 +40,11 @@ _C = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.480158728947672
       -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
 
 
+def _cpu() -> bool:
+    """Whether programs traced now run on CPU (JAX's default backend)."""
+    return jax.default_backend() == "cpu"
+
+
 def _horner(z, coefs):
     acc = coefs[-1]
     for c in coefs[-2::-1]:
@@ -51,7 +57,7 @@ def _sincos(x):
     if jnp.dtype(x.dtype) != jnp.float64:  # float32 transcendentals vectorise already
         return jnp.sin(x), jnp.cos(x)
     # the polynomials pay on CPU only; other backends have vectorised float64 sin/cos
-    return lax.platform_dependent(x, cpu=_sincos_poly, default=lambda x: (jnp.sin(x), jnp.cos(x)))
+    return _sincos_poly(x) if _cpu() else (jnp.sin(x), jnp.cos(x))
 
 
 def _sincos_poly(x):
@@ -109,7 +115,7 @@ def _atan_unit(t):
 def _atan2(y, x):
     if jnp.dtype(jnp.result_type(y, x)) != jnp.float64:
         return jnp.arctan2(y, x)
-    return lax.platform_dependent(y, x, cpu=_atan2_poly, default=jnp.arctan2)
+    return _atan2_poly(y, x) if _cpu() else jnp.arctan2(y, x)
 
 
 def _atan2_poly(y, x):

@@ -410,7 +410,7 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
         raise ValueError(f"checkpoint must be one of {CHECKPOINT_MODES}, got {checkpoint!r}")
     blocks, steps = checkpoint in (True, "blocks"), bool(checkpoint)
     p = cast(p, s.dtype)
-    wave_model = wv.discretise(p.waves, s.dt * s.wave_hold)
+    wave_model = wv.discretise(p.waves, s.dt * s.wave_hold) if s.waves else None  # expm: not traced without waves
     p = _components(p)
     key = rng.key_words(key) if s.waves else key
     state = _hold(s, p, jnp.asarray(0), initial_state(s, p))
