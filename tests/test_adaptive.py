@@ -138,8 +138,9 @@ def test_reverse_mode_gradient_matches_finite_differences():
         return jnp.sum(out.metrics.rms_tau ** 2) + jnp.sum(out.final.plant.nu ** 2), out.metrics.intervals_capped
 
     beta = jnp.asarray(p.gains.beta)
+    cost = jax.jit(cost)  # one compiled forward program for the check and the six differences
     assert int(cost(beta)[1]) == 0  # the bound of 16 substeps per interval was enough
-    g = jax.grad(lambda b: cost(b)[0])(beta)
+    g = jax.jit(jax.grad(lambda b: cost(b)[0]))(beta)
     for i in range(3):
         h = 1e-4 * float(beta[i])
         e = jnp.zeros(3).at[i].set(h)

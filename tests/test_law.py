@@ -103,7 +103,7 @@ def test_params_are_traced_leaves_of_Params():
         return jnp.sum(m.rms_tau ** 2)
     kd = jnp.array([8.0, 8.0, 2.0])
     g = jax.jit(jax.grad(cost))(kd)
-    h = 1e-4
+    h, cost = 1e-4, jax.jit(cost)  # one compiled forward program for the six differences
     for i in range(3):
         e = jnp.zeros(3).at[i].set(h)
         fd = (cost(kd + e) - cost(kd - e)) / (2 * h)

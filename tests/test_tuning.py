@@ -552,10 +552,11 @@ def test_estimators_work_on_a_user_law():
 
 
 def test_tune_a_user_law_through_the_library(tmp_path):
-    res = tu.run(_pid_cfg(iterations=2, eval_trajectories=2, random_search=True, mode="reverse",
+    # forward mode: a fraction of reverse mode's compile; reverse mode on a user law is test_estimators_work_on_a_user_law's
+    res = tu.run(_pid_cfg(iterations=2, eval_trajectories=2, random_search=True, mode="forward",
                           learning_rate=0.3), law=pid_law.LAW)
     assert set(res.params) == {"kp", "kd", "ki"} and res.params["ki"] == [0.1, 0.1, 0.05]  # ki is not free
-    assert res.mode["law"] == "pid" and res.mode["law_origin"] == "python" and res.mode["estimators"] == {"reverse": 2}
+    assert res.mode["law"] == "pid" and res.mode["law_origin"] == "python" and res.mode["estimators"] == {"forward": 2}
     rows = {r["gains"]: r for r in res.table()}
     assert set(rows) == {"initial", "tuned", "random_search"} and rows["tuned"]["n"] == 2
     assert res.convergence["status"] == "not checked" and res.held_out["engine"] == "in-process"

@@ -200,13 +200,15 @@ def _cost(cfg, law=None):
 
 
 def test_reverse_gradient_through_a_user_law_matches_the_builtin():
-    """Reverse mode through the user Law's params equals reverse mode through the built-in
-    RC's gains (forward against reverse mode is tests/test_gradients.py's)."""
+    """Reverse mode through the user Law's params equals forward mode through the built-in
+    RC's gains: two implementations and two evaluation orders of one derivative (forward mode
+    costs a fraction of reverse mode to trace and compile; the built-in's reverse against
+    forward mode is tests/test_gradients.py's)."""
     cfg = load_config(None, {**BASE, "simulation.t_final": 0.5})
     cost_user, beta = _cost(cfg, rc_for(cfg))
     cost_rc, _ = _cost(cfg)
     value, grad = jax.jit(jax.value_and_grad(cost_user))(beta)
-    value_rc, grad_rc = jax.jit(jax.value_and_grad(cost_rc))(beta)
+    value_rc, grad_rc = jax.jit(lambda b: (cost_rc(b), jax.jacfwd(cost_rc)(b)))(beta)
     assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 0
     _close(value, value_rc)
     _close(grad, grad_rc, rtol=1e-7, atol=1e-12)
