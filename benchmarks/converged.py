@@ -162,35 +162,37 @@ def jax_single(law: str, t_final: float, repeat: int, record: bool = True) -> di
 
 
 def jax_batched(law: str, t_final: float, seeds: int, repeat: int, lane: int | None = None) -> dict:
-    """``seeds`` trajectories through the Monte Carlo engine's kernel: vmapped lanes of
-    ``lane`` trajectories (default: the whole batch over the CPU devices), the batch split
-    over the local devices; wall and process CPU time of the run (compile apart)."""
+    """``seeds`` trajectories as the Monte Carlo engine runs them: vmapped lanes of ``lane``
+    trajectories (default: the whole batch per device), the lane groups of each device one
+    after the other (``lax.map``), the devices side by side (``shard_map``, one program per
+    device); wall and process CPU time of the run (compile apart).
+
+    A ``lax.map`` over a batch axis sharded by ``jit`` alone is not split: XLA's partitioner
+    runs every lane group on every device (twice the CPU of one device for the same result
+    on 2 devices, measured), so the split is explicit."""
     import jax
     import numpy as np
+    from jax.sharding import Mesh, PartitionSpec as PS
 
-    from jaxusv.sim.batch import keys_for, shard, shared_axes
+    from jaxusv.sim.batch import devices_for, keys_for, shared_axes
     from jaxusv.sim.rollout import rollout
     from jaxusv.sim.scenario import build
 
     s, p = build(_config(law, t_final), record=False)
     s = dataclasses.replace(s, lane_axis="lanes")
     keys = keys_for(0, np.arange(seeds))
-    n_dev = len(jax.local_devices())
-    per_dev = -(-seeds // n_dev)
+    per_dev = -(-seeds // len(jax.local_devices()))
     lane = min(lane or per_dev, per_dev)
-    one = jax.vmap(lambda q, k: rollout(s, q, k), in_axes=(shared_axes(p), 0), axis_name="lanes")
-    # lane groups of ``lane`` trajectories run one after the other (lax.map) on each device
     groups = -(-seeds // lane)
-    f = jax.jit(lambda q, ks: jax.lax.map(lambda kk: one(q, kk), ks))
+    devices = devices_for(groups)
+    n_dev = len(devices)
+    one = jax.vmap(lambda q, k: rollout(s, q, k), in_axes=(shared_axes(p), 0), axis_name="lanes")
+    local = lambda q, kk: jax.lax.map(lambda k: one(q, k), kk)  # noqa: E731  (groups of one device, lane)
+    f = jax.jit(jax.shard_map(local, mesh=Mesh(np.array(devices), ("d",)), in_specs=(PS(), PS("d")),
+                              out_specs=PS("d"), check_vma=False))
     pad = groups * lane - seeds
     ks = keys if not pad else jax.numpy.concatenate([keys, keys[:pad]])
     ks = ks.reshape((groups, lane) + ks.shape[1:])
-    if groups % n_dev == 0 and n_dev > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec as PS
-
-        mesh = Mesh(np.array(jax.local_devices()), ("batch",))
-        p = jax.device_put(p, NamedSharding(mesh, PS()))
-        ks = jax.device_put(ks, NamedSharding(mesh, PS("batch")))
     t0 = time.perf_counter()
     compiled = f.lower(p, ks).compile()
     compile_s = time.perf_counter() - t0
