@@ -211,8 +211,8 @@ def jax_batched(law: str, t_final: float, seeds: int, repeat: int, lane: int | N
             "steps_accepted": float(acc.mean()), "steps_rejected": float(rej.mean()),
             "evaluations": float(_evaluations(acc, rej, s.n_steps).mean()),
             "lockstep_waste": float(1.0 - needed / (ran.sum() * lane)),
-            "rms_tau": np.asarray(m.rms_tau).tolist(), "diverged": int(np.sum(m.diverged)),
-            "intervals_capped": int(np.sum(m.intervals_capped))}
+            "rms_tau": np.asarray(m.rms_tau).tolist(), "final_eta": np.asarray(m.final_eta).tolist(),
+            "diverged": int(np.sum(m.diverged)), "intervals_capped": int(np.sum(m.intervals_capped))}
 
 
 def peer(mod, law: str, t_final: float, seeds: int, repeat: int, parallel: bool, threads=None) -> dict:
