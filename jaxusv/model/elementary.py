@@ -5,6 +5,8 @@ backend: on CPU float64 uses them, elsewhere and in float32 the library function
 used.  (``lax.platform_dependent`` would defer the choice to lowering, but it puts a
 ``cond`` with both branches at every call into the traced program -- thousands in a
 rollout -- which makes tracing, reverse mode above all, and compiling markedly slower.)
+A program traced under one default backend and run on another gets the other variant:
+as accurate, only slower or faster there.
 
 XLA's CPU backend evaluates float64 ``sin``, ``cos`` and ``atan2`` one element at a
 time, each at tens of times the cost of a multiply-add, so in the rollout's step they
