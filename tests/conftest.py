@@ -13,7 +13,6 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 if "JAXUSV_COMPILATION_CACHE" not in os.environ:
     os.environ["JAXUSV_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jaxusv-test-cache-")
     atexit.register(shutil.rmtree, os.environ["JAXUSV_COMPILATION_CACHE"], ignore_errors=True)
-CACHE = os.environ["JAXUSV_COMPILATION_CACHE"]
 
 from jaxusv import xla_flags  # noqa: E402
 
@@ -21,9 +20,12 @@ xla_flags.apply()  # what the command line sets, before JAX starts its backend
 
 import jax  # noqa: E402
 
+from jaxusv.cli import cache_dir  # noqa: E402
+
 jax.config.update("jax_enable_x64", True)
-if CACHE.strip().lower() not in ("", "off", "0", "no", "false"):  # the test processes use it too
-    jax.config.update("jax_compilation_cache_dir", CACHE)
+CACHE = cache_dir()  # the command line's reading of $JAXUSV_COMPILATION_CACHE ("off": None)
+if CACHE is not None:  # the test processes use it too, for every kernel however quick to compile
+    jax.config.update("jax_compilation_cache_dir", str(CACHE))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 import pytest  # noqa: E402

@@ -7,11 +7,9 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
-
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 
 #: Run in a process of 2 CPU devices: 3 trajectories as lane groups of 2 (padded to 4: one
 #: group per device, shard_map), and 6 as 3 groups of 2 (3 groups do not divide over 2
@@ -31,7 +29,7 @@ json.dump({k: {f: v[f] for f in ("devices", "lane", "rms_tau", "final_eta", "ste
 
 
 def test_batched_benchmark_splits_lane_groups_over_devices_without_mixing_trajectories():
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-c", SPLIT], cwd=ROOT, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -591,7 +591,6 @@ def test_cli_tunes_a_law_named_in_toml_from_outside_the_repository(tmp_path):
     shutil.copy(os.path.join(ROOT, "tests", "pid_law.py"), tmp_path / "mylaw.py")
     text = (TINY.replace('[controller]\n', '[controller]\nlaw = "mylaw:LAW"\n')
             .replace('free = ["eps"]', 'free = ["kd", "kp"]\n[tuning.bounds]\nkd = [1.0, 50.0]')
-            .replace("mode = \"fd\"\n", "mode = \"fd\"\n")
             .replace("eval_trajectories = 3", "eval_trajectories = 0"))  # held-out runs: test_cli_tune_end_to_end
     tuning, bounds = text.split("[tuning.bounds]")
     bounds_line, rest = bounds.strip().split("\n", 1)

@@ -208,7 +208,7 @@ def test_reverse_gradient_through_a_user_law_matches_the_builtin():
     cost_user, beta = _cost(cfg, rc_for(cfg))
     cost_rc, _ = _cost(cfg)
     value, grad = jax.jit(jax.value_and_grad(cost_user))(beta)
-    value_rc, grad_rc = jax.jit(lambda b: (cost_rc(b), jax.jacfwd(cost_rc)(b)))(beta)
+    grad_rc, value_rc = jax.jit(jax.jacfwd(lambda b: (cost_rc(b),) * 2, has_aux=True))(beta)  # one forward pass
     assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 0
     _close(value, value_rc)
     _close(grad, grad_rc, rtol=1e-7, atol=1e-12)
