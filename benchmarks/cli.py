@@ -13,6 +13,7 @@ import sys
 from jaxusv import cli
 from jaxusv.config import ConfigError, load_config, parse_assignments
 from jaxusv.io import write_json
+from jaxusv.sim import batch
 
 from . import DEFAULT_BATCHES, NUMPY_T_FINAL
 from .report import format_table, write_plots
@@ -51,7 +52,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "widths (vmapped trajectories on one device; e.g. 1 32 256 1024 4096 on a GPU)")
     p.add_argument("--lane-sweep-t-final", type=float, default=1.0,
                    help="horizon (s) of each lane-sweep point (default 1)")
+    p.add_argument("--lane", type=_lane, default=batch.LANE, metavar="WIDTH|none",
+                   help=f"run_batch's block width: trajectories a device runs side by side (default "
+                        f"{batch.LANE}; none: one vmap of each device's share)")
+    p.add_argument("--block-sweep", type=_lane, nargs="+", default=None, metavar="WIDTH|none",
+                   help="instead of the benchmark: steps/s of run_batch at these block widths for each --batch, "
+                        "split over every device, against one vmap of each device's share and the Numba peer")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _lane(text: str):
+    """A block width: an integer, or "none" (None)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"an integer or none, got {text!r}") from None
 
 
 def parser() -> argparse.ArgumentParser:
@@ -82,6 +99,8 @@ def check(args) -> None:
                           key="--lane-sweep-t-final")
     for flag, v in (("--repeats", args.repeats), ("--grad-batch", args.grad_batch),
                     *(("--lane-sweep", w) for w in getattr(args, "lane_sweep", None) or ()),
+                    *(("--block-sweep", w) for w in getattr(args, "block_sweep", None) or () if w is not None),
+                    ("--lane", getattr(args, "lane", None)),
                     ("--numba-threads", args.numba_threads), *(("--batch", b) for b in args.batch)):
         if v is not None and v < 1:
             raise ConfigError(f"{flag}: must be >= 1, got {v!r}", key=flag)
@@ -108,6 +127,18 @@ def run(args) -> int:
         if args.json:
             write_json(args.json, res)
         return 0
+    if args.block_sweep:
+        from .blocks import format_sweep as format_blocks, sweep as block_sweep
+
+        c = cfg.updated(FIXED_STEP) if cfg.simulation.integrator == "auto" else cfg
+        if args.precision:
+            c = c.updated({"simulation.precision": args.precision})
+        res = block_sweep(c, args.batch, args.block_sweep, args.t_final or 2.0, repeats=args.repeats,
+                          numba=not args.no_numba, threads=args.numba_threads, progress=progress)
+        print(format_blocks(res))
+        if args.json:
+            write_json(args.json, res)
+        return 0
     if cfg.simulation.integrator == "auto":  # what "auto" would pick in continuous mode is not the peers' kernel
         cfg = cfg.updated(FIXED_STEP)
     if cfg.integrator().name != "rk4":
@@ -123,7 +154,7 @@ def run(args) -> int:
                     grad=False if args.no_grad else args.grad,
                     roof=not args.no_roofline, recompile=not args.no_recompile, numpy_t_final=args.numpy_t_final,
                     grad_batch=args.grad_batch, grad_t_final=args.grad_t_final, horizons=horizons,
-                    numba_threads=args.numba_threads, progress=progress)
+                    numba_threads=args.numba_threads, lane=args.lane, progress=progress)
     if args.plots:
         res["plots"] = write_plots(res, args.plots)
     print(format_table(res))

@@ -89,15 +89,15 @@ def cache_hits():
         monitoring.unregister_event_listener(listener)
 
 
-def jax_forward(cfg: Config, n: int, repeats: int, seed: int = 0) -> dict:
-    """Compile the batched kernel (jaxusv.sim.batch.run_batch, AOT) and time it.
-    Returns (results, the compiled executable)."""
+def jax_forward(cfg: Config, n: int, repeats: int, seed: int = 0, lane: int | None = batch.LANE) -> dict:
+    """Compile the batched kernel (jaxusv.sim.batch.run_batch at block width ``lane``, AOT)
+    and time it.  Returns (results, the compiled executable)."""
     s, p = scenario.build(cfg, record=False)
     axes = batch.shared_axes(p)
     p, keys = batch.shard(p, batch.keys_for(seed, np.arange(n)))
     reset_peak_rss()
     t0 = time.perf_counter()
-    lowered = batch.run_batch.lower(s, axes, p, keys)
+    lowered = batch.run_batch.lower(s, axes, p, keys, lane=lane)
     t1 = time.perf_counter()
     with cache_hits() as hits:
         compiled = lowered.compile()
@@ -105,7 +105,7 @@ def jax_forward(cfg: Config, n: int, repeats: int, seed: int = 0) -> dict:
     walls, cpus, out = timed(lambda: compiled(p, keys), repeats)
     med = statistics.median(walls)
     m = out.metrics
-    res = {"batch": n, "n_steps": s.n_steps, "trace_lower_s": t1 - t0, "compile_s": t2 - t1,
+    res = {"batch": n, "lane": lane, "n_steps": s.n_steps, "trace_lower_s": t1 - t0, "compile_s": t2 - t1,
            "compile_from_cache": hits["n"] > 0,
            "wall_s": walls, "median_s": med, "steps_per_s": n * s.n_steps / med,
            "cpu_s": cpus, "median_cpu_s": statistics.median(cpus),

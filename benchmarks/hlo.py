@@ -148,7 +148,7 @@ def roofline(cfg: Config, n: int, throughput: float | None, peak: dict, reuse=No
         s = dataclasses.replace(s, n_steps=steps)  # N1 + 1 is no multiple of record_every: no config has it
         axes = batch.shared_axes(p)
         keys = batch.keys_for(0, np.arange(n))
-        compiled = batch.run_batch.lower(s, axes, p, keys).compile()
+        compiled = batch.run_batch.lower(s, axes, p, keys, lane=None).compile()  # one vmap: one step loop
         costs[steps] = _cost(compiled)
         if steps == n1:
             texts = compiled.as_text()

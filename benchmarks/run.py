@@ -10,6 +10,7 @@ import numpy as np
 
 from jaxusv import examples
 from jaxusv.config import Config, ConfigError, load_config
+from jaxusv.sim.batch import LANE
 from jaxusv.sim.scenario import check_precision
 
 from . import DEFAULT_BATCHES
@@ -46,11 +47,13 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
               repeats: int = 3, precision: str | None = None, quick: bool = False,
               numpy: bool = True, numba: bool = True, grad: bool | None = None, roof: bool = True,
               recompile: bool = True, numpy_t_final: float = 1.0, grad_batch: int | None = None,
-              grad_t_final: float | None = None, horizons=None, numba_threads=None, progress=None) -> dict:
+              grad_t_final: float | None = None, horizons=None, numba_threads=None, lane=LANE,
+              progress=None) -> dict:
     """Run the benchmark; returns a JSON-able dict (see :func:`format_table`).
 
     ``grad=None``: the gradient benchmark runs except with ``quick`` (its two compiles
-    take minutes on a small machine)."""
+    take minutes on a small machine).  ``lane``: :func:`jaxusv.sim.batch.run_batch`'s block
+    width (None: one vmap of each device's share)."""
     say = progress or (lambda *a: None)
     if grad is None:
         grad = not quick
@@ -74,7 +77,7 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
                         "full_n_steps": int(round(full_t / cfg.simulation.dt)),
                         "extrapolated": cfg.simulation.t_final < full_t,
                         "batched": "per-trajectory wave keys keys_for(0, i); all other parameters shared"},
-           "machine": machine(prec), "repeats": repeats, "rss_baseline_mb": current_rss_mb()}
+           "machine": machine(prec), "repeats": repeats, "lane": lane, "rss_baseline_mb": current_rss_mb()}
     n_full = res["scenario"]["full_n_steps"]
     phases = res["phase_s"] = {}
     clock = [time.perf_counter()]
@@ -97,7 +100,7 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
     for n in batches:
         say(f"jax: batch {n}, {res['scenario']['n_steps']} steps: compile + {repeats} runs ...")
         row = {"batch": n}
-        row["jax"], compiled = jax_forward(cfg, n, repeats)
+        row["jax"], compiled = jax_forward(cfg, n, repeats, lane=lane)
         if n == min(batches):
             compiled_small = compiled
         del compiled
@@ -150,13 +153,15 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
         say("jax: roofline (cost analysis at three horizons) ...")
         big = max(rows, key=lambda r: r["batch"])["jax"]["steps_per_s"]
         n_steps = res["scenario"]["n_steps"]
-        reuse = (n_steps, compiled_small) if n_steps % cfg.simulation.record_every == 0 else None
+        small = min(rows, key=lambda r: r["batch"])["jax"]
+        whole = lane is None or small["batch"] // small["devices"] <= lane  # compiled as one vmap a device
+        reuse = (n_steps, compiled_small) if whole and n_steps % cfg.simulation.record_every == 0 else None
         res["roofline"] = roofline(cfg, min(batches), big, res["machine"]["peak"], reuse)
         res["roofline"]["throughput_batch"] = max(batches)
         lap("roofline")
 
     if horizons:
-        res["horizon_sweep"] = horizon_sweep(cfg, min(batches), horizons, repeats, nb_mod, say, rows)
+        res["horizon_sweep"] = horizon_sweep(cfg, min(batches), horizons, repeats, nb_mod, say, rows, lane)
         lap("horizon_sweep")
 
     res["targets"] = targets(res)
@@ -167,14 +172,14 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
     return res
 
 
-def horizon_sweep(cfg, n, horizons, repeats, nb_mod, say, rows) -> dict:
+def horizon_sweep(cfg, n, horizons, repeats, nb_mod, say, rows, lane=LANE) -> dict:
     """Wall time against horizon at batch n (JAX compiled per horizon; Numba too)."""
     pts = []
     for T in sorted(set(steps_for(cfg, h) for h in horizons)):
         c = cfg.updated({"simulation.t_final": T})
         say(f"jax: horizon {T:g} s, batch {n} ...")
         reuse = next((r for r in rows if r["batch"] == n and r["jax"]["n_steps"] == round(T / cfg.simulation.dt)), None)
-        j = reuse["jax"] if reuse else jax_forward(c, n, repeats)[0]
+        j = reuse["jax"] if reuse else jax_forward(c, n, repeats, lane=lane)[0]
         pt = {"t_final": T, "n_steps": j["n_steps"], "jax_median_s": j["median_s"], "jax_cpu_s": j["median_cpu_s"]}
         if nb_mod is not None:
             nb = reuse["numba"] if reuse and "numba" in reuse else numba_forward(nb_mod, c, n, repeats)

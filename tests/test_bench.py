@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -405,3 +406,17 @@ def test_lane_sweep_prints_steps_per_second_for_both_integrators(capsys):
     assert all(float(r[4]) > 0 for r in rows)  # steps/s
     assert all(r[5] == "-" for r in rows[:2]) and all(float(r[5]) > 0 for r in rows[2:])  # attempts/s
     assert main(["--lane-sweep", "0"]) == 2
+
+
+def test_block_sweep_on_two_devices_keeps_the_bits(tmp_path):
+    """python -m benchmarks --block-sweep: run_batch's blocks on 2 CPU devices (a shard_map
+    of lax.map over vmaps) against one vmap of each device's share, the same metrics."""
+    out = tmp_path / "blocks.json"
+    flags = os.environ.get("XLA_FLAGS", "")
+    env = {**os.environ, "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}
+    subprocess.run([sys.executable, "-m", "benchmarks", "--block-sweep", "8", "none", "--batch", "32",
+                    "--t-final", "0.05", "--repeats", "1", "--no-numba", "--quiet", "--json", str(out)],
+                   cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    pts = json.loads(out.read_text())["points"]
+    assert [(q["lane"], q["devices"], q["per_device"]) for q in pts] == [(None, 2, 16), (8, 2, 16)]
+    assert pts[1]["max_metric_difference"] == 0.0 and all(q["steps_per_s"] > 0 for q in pts)

@@ -93,3 +93,32 @@ def test_a_lane_does_not_depend_on_its_neighbours():
     for x, y in zip(jax.tree_util.tree_leaves((a.metrics, a.record)), jax.tree_util.tree_leaves((b.metrics, b.record))):
         np.testing.assert_array_equal(np.asarray(x)[0], np.asarray(y)[0])
     assert int(a.metrics.steps_accepted[1]) != int(b.metrics.steps_accepted[1])
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "adaptive"])
+def test_blocks_give_the_bits_of_one_vmap(integrator):
+    """run_batch's blocks (a lax.map over vmaps of multiples of VECTOR trajectories, the last
+    block padded) give what one vmap of the whole batch gives, lanes apart: metrics, final
+    state and recorded states bit for bit; the recorded tau, the law evaluated once more at
+    the recorded state in a program of another width, to the last bits (measured 4e-16)."""
+    from jaxusv.sim.batch import VECTOR
+
+    s, p = case() if integrator == "rk4" else case(integrator=ADAPTIVE)
+    n = 3 * VECTOR
+    axes = shared_axes(p)._replace(initial=shared_axes(p.initial)._replace(nu=0))
+    pb = p._replace(initial=p.initial._replace(nu=np.asarray(p.initial.nu) * (1 + 0.05 * np.arange(n))[:, None]))
+    whole = run_batch(s, axes, pb, keys_for(0, np.arange(n)), lane=None)
+    assert len(set(np.asarray(whole.metrics.rms_tau[:, 0]).tolist())) == n  # the lanes differ
+    exact = lambda r: (r.metrics, r.final.plant, r.record._replace(tau=None))  # noqa: E731
+    for lane in (VECTOR, 2 * VECTOR):  # 3 blocks; 2 blocks, the last half padding
+        out = run_batch(s, axes, pb, keys_for(0, np.arange(n)), lane=lane)
+        for x, y in zip(jax.tree_util.tree_leaves(exact(whole)), jax.tree_util.tree_leaves(exact(out))):
+            assert np.shape(x) == np.shape(y)
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_allclose(np.asarray(out.record.tau), np.asarray(whole.record.tau), rtol=1e-12, atol=1e-14)
+
+
+def test_run_batch_refuses_a_lane_below_one():
+    s, p = case()
+    with pytest.raises(ValueError, match="lane"):
+        run_batch(s, shared_axes(p), p, keys_for(0, [0]), lane=0)

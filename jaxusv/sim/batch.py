@@ -12,6 +12,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as PS
 
 from .rollout import Params, Rollout, Settings, rollout
 
@@ -39,10 +40,33 @@ def batched_rollout(settings: Settings, in_axes, checkpoint: bool = False):
     return jax.vmap(lambda p, k: rollout(settings, p, k, checkpoint=checkpoint), in_axes=(in_axes, 0))
 
 
-def run_batch(settings: Settings, in_axes, params: Params, keys) -> Rollout:
+#: Most trajectories a device runs side by side in :func:`run_batch`: its share of the batch
+#: runs as a sequence of blocks of at most this many vmapped trajectories, each block its
+#: whole rollout.  A narrow block keeps the step's working set in the core's caches, and
+#: its step loop, under ``jaxusv.xla_flags.SMALL_LOOP_BYTES``, compiles into one kernel
+#: (docs/development/performance.md); results per trajectory do not depend on it.
+LANE = 128
+#: Block widths are rounded to multiples of this (from ``lane`` >= it): float64 blocks of
+#: such widths give the same bits as one vmap of the whole batch (a multiple of it too).
+VECTOR = 8
+
+
+def run_batch(settings: Settings, in_axes, params: Params, keys, lane: int | None = LANE) -> Rollout:
     """Jitted one-level batch: trajectory i uses the i-th slice of batched leaves and keys[i].
-    ``in_axes`` is static, held as (treedef, leaves): a law's params may be a dict."""
-    return _run_batch(settings, *_static_axes(in_axes), params, keys)
+
+    With ``keys`` sharded along the batch (:func:`shard`), each device runs its slice;
+    a device's slice runs in blocks of at most ``lane`` trajectories, one after another
+    (balanced, widths a multiple of :data:`VECTOR`, the last block padded by repeating
+    its final trajectory); ``lane=None`` vmaps the
+    whole slice at once.  ``in_axes`` is static, held as (treedef, leaves): a law's params
+    may be a dict."""
+    return _run_batch(settings, *_static_axes(in_axes), _lane(lane), *_mesh_of(keys), params, keys)
+
+
+def _lane(lane) -> int | None:
+    if lane is not None and (isinstance(lane, bool) or int(lane) != lane or lane < 1):
+        raise ValueError(f"run_batch: lane must be an integer >= 1 or None, got {lane!r}")
+    return None if lane is None else int(lane)
 
 
 def _static_axes(in_axes) -> tuple:
@@ -50,12 +74,63 @@ def _static_axes(in_axes) -> tuple:
     return treedef, tuple(leaves)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _run_batch(settings: Settings, treedef, leaves: tuple, params: Params, keys) -> Rollout:
-    return batched_rollout(settings, jax.tree_util.tree_unflatten(treedef, leaves))(params, keys)
+def _mesh_of(keys) -> tuple:
+    """(mesh, axis name) when ``keys`` are split along the batch over several devices, else (None, None)."""
+    sh = getattr(keys, "sharding", None)  # None on a tracer: the caller's jit places the batch
+    if isinstance(sh, NamedSharding) and len(sh.device_set) > 1 and len(sh.spec) and sh.spec[0] is not None:
+        return sh.mesh, sh.spec[0]
+    return None, None
 
 
-run_batch.lower = lambda settings, in_axes, params, keys: _run_batch.lower(settings, *_static_axes(in_axes), params, keys)
+def blocked_rollout(settings: Settings, treedef, leaves: tuple, lane: int | None, params: Params, keys) -> Rollout:
+    """The batch of ``keys`` as ``lax.map`` over blocks of at most ``lane`` vmapped trajectories."""
+    in_axes = jax.tree_util.tree_unflatten(treedef, leaves)
+    f = batched_rollout(settings, in_axes)
+    n = keys.shape[0]
+    if lane is None or n <= lane:
+        return f(params, keys)
+    if lane >= VECTOR:
+        lane -= lane % VECTOR
+    m = -(-n // lane)
+    w = -(-n // m)
+    if lane >= VECTOR:
+        w = -(-w // VECTOR) * VECTOR
+        m = -(-n // w)
+    rows = np.minimum(np.arange(m * w), n - 1)  # the last block padded with trajectory n-1
+
+    def blocks(a):
+        return a[rows].reshape((m, w) + a.shape[1:])
+
+    flat = treedef.flatten_up_to(params)
+    batched = [blocks(a) for a, ax in zip(flat, leaves) if ax is not None]
+
+    def block(xs):
+        part, k = xs
+        it = iter(part)
+        return f(jax.tree_util.tree_unflatten(treedef, [next(it) if ax is not None else a
+                                                         for a, ax in zip(flat, leaves)]), k)
+
+    out = jax.lax.map(block, (batched, blocks(keys)))
+    return jax.tree_util.tree_map(lambda a: a.reshape((m * w,) + a.shape[2:])[:n], out)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
+def _run_batch(settings: Settings, treedef, leaves: tuple, lane, mesh, axis, params: Params, keys) -> Rollout:
+    if mesh is None:  # one device (or the caller's jit places the batch)
+        return blocked_rollout(settings, treedef, leaves, lane, params, keys)
+    if lane is None or keys.shape[0] // mesh.shape[axis] <= lane:
+        # one vmap of the whole batch, split over the devices by the sharding of its inputs
+        return blocked_rollout(settings, treedef, leaves, None, params, keys)
+    specs = jax.tree_util.tree_unflatten(treedef, [PS() if ax is None else PS(axis) for ax in leaves])
+    local = functools.partial(blocked_rollout, settings, treedef, leaves, lane)
+    return jax.shard_map(local, mesh=mesh, in_specs=(specs, PS(axis)), out_specs=PS(axis), check_vma=False)(params, keys)
+
+
+def _lower(settings, in_axes, params, keys, lane: int | None = LANE):
+    return _run_batch.lower(settings, *_static_axes(in_axes), _lane(lane), *_mesh_of(keys), params, keys)
+
+
+run_batch.lower = _lower
 
 
 def keys_for(seed: int, indices) -> jnp.ndarray:
@@ -76,8 +151,6 @@ def shard(params: Params, keys, devices=None):
     """``params`` replicated and ``keys`` split along the batch over :func:`devices_for`:
     :func:`run_batch` (or any jit of a batched rollout) then runs one slice per device,
     in parallel -- on CPU one device per core (``jaxusv.xla_flags.use_all_cores``)."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as PS
-
     mesh = Mesh(np.array(devices_for(len(keys), devices)), ("batch",))
     return (jax.device_put(params, NamedSharding(mesh, PS())),
             jax.device_put(keys, NamedSharding(mesh, PS("batch"))))
