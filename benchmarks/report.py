@@ -19,7 +19,8 @@ def format_table(res: dict) -> str:
     ext = (f"; timed over {sc['t_final']:g} s, {sc['full_t_final']:g} s walls EXTRAPOLATED"
            if sc["extrapolated"] else "")
     lines.append(f"python -m benchmarks: {sc['law']} {sc['sampling']}, waves={'on' if sc['waves'] else 'off'}, "
-                 f"trajectory {sc['trajectory']}, dt={sc['dt']:g} s, {sc['n_steps']} steps/trajectory{ext}")
+                 f"trajectory {sc['trajectory']}, dt={sc['dt']:g} s, {sc['n_steps']} steps/trajectory{ext}"
+                 + (f"; run_batch lane {res['lane'] or 'none'}" if "lane" in res else ""))
     nb = res["numba"]
     lines.append(f"device {mc['device']} ({mc['cpu_model']}, {mc['cores']} cores, {' '.join(mc['simd'])}); "
                  f"JAX {mc['jax']} {mc['precision']}; "
