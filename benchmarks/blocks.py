@@ -56,7 +56,7 @@ def sweep(cfg: Config, batches, lanes, t_final: float, repeats: int = 3, numba: 
             t0 = time.perf_counter()
             compiled = batch.run_batch.lower(s, axes, ps, keys, lane=lane).compile()
             compile_s = time.perf_counter() - t0
-            walls, cpus, out = timed(lambda: compiled(ps, keys), repeats)
+            walls, cpus, out = timed(lambda f=compiled, q=ps, k=keys: f(q, k), repeats)
             wall, cpu = float(np.median(walls)), float(np.median(cpus))
             ref = out.metrics if ref is None else ref
             pt = {"batch": n, "lane": lane, "devices": devices, "per_device": n // devices, "n_steps": s.n_steps,
@@ -69,7 +69,6 @@ def sweep(cfg: Config, batches, lanes, t_final: float, repeats: int = 3, numba: 
                 pt["over_numba"] = pt["steps_per_s"] / peers[n]["steps_per_s"]
                 pt["over_numba_per_cpu_s"] = pt["steps_per_cpu_s"] / peers[n]["steps_per_cpu_s"]
             points.append(pt)
-            del compiled
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}:{dev.device_kind}", "t_final": c.simulation.t_final, "precision": s.dtype,
             "points": points, "numba": {str(n): v for n, v in peers.items()}, "numba_why_not": why}

@@ -128,7 +128,8 @@ def run(args) -> int:
             write_json(args.json, res)
         return 0
     if args.block_sweep:
-        from .blocks import format_sweep as format_blocks, sweep as block_sweep
+        from .blocks import format_sweep as format_blocks
+        from .blocks import sweep as block_sweep
 
         c = cfg.updated(FIXED_STEP) if cfg.simulation.integrator == "auto" else cfg
         if args.precision:
