@@ -17,23 +17,6 @@ if "JAXUSV_COMPILATION_CACHE" not in os.environ:
 from jaxusv import xla_flags  # noqa: E402
 
 xla_flags.apply()  # what the command line sets, before JAX starts its backend
-#: The test processes compile without LLVM's optimisation passes: most tests run a program for
-#: milliseconds after compiling it for seconds, and XLA's CPU compile is ~40 % shorter at
-#: level 0 with the same results (tests/test_elementary.py and the reference tests run on it).
-#: Runs that compute for longer than they compile are started with :func:`optimised_env`;
-#: ``JAXUSV_TEST_OPTIMISED=1`` compiles everything at XLA's default level.
-FAST_COMPILE = "--xla_backend_optimization_level=0"
-if os.environ.get("JAXUSV_TEST_OPTIMISED") != "1" and FAST_COMPILE not in os.environ["XLA_FLAGS"]:
-    os.environ["XLA_FLAGS"] += " " + FAST_COMPILE
-
-
-def optimised_env(env=None) -> dict:
-    """``env`` (default: this process's environment) with XLA's default optimisation level, for
-    a subprocess that computes more than it compiles (the persistent cache keys on the flags,
-    so it shares no executable with the test processes)."""
-    env = dict(os.environ if env is None else env)
-    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f != FAST_COMPILE)
-    return env
 
 import jax  # noqa: E402
 

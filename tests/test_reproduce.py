@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT, SWEEPS, optimised_env
+from conftest import ROOT, SWEEPS
 
 from jaxusv.paper import figures as plots
 
@@ -27,7 +27,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="session")
 def quick_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "out"
-    env = {**optimised_env(), "MPLBACKEND": "Agg"}  # minutes of computing: compiled optimised
+    env = {**os.environ, "MPLBACKEND": "Agg"}
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "jaxusv", "reproduce", "--quick", "--out", str(out)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
