@@ -1,6 +1,7 @@
-"""The converged continuous mode (R15) of jaxusv against its Numba Dormand-Prince peer
-(:mod:`benchmarks.numba_dopri5`: same model, pair, tolerances, PI controller, hold grid and
-wave noise), and against the 5 ms fixed step, in one process on one machine.
+"""The converged continuous mode of jaxusv (adaptive Dormand-Prince 5(4)) against its
+Numba Dormand-Prince peer (:mod:`benchmarks.numba_dopri5`: same model, pair, tolerances,
+PI controller, hold grid and wave noise), and against the 5 ms fixed step, in one process
+on one machine.
 
     python -m benchmarks.converged                       # the full sizes below (an hour on 2 cores)
     python -m benchmarks.converged --single-t-final 10 --seeds 64 --horizons 10 --no-fixed
@@ -330,7 +331,9 @@ def format_result(res: dict) -> str:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.converged", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.converged",
+                                 description="The converged continuous mode of jaxusv (adaptive Dormand-Prince 5(4)) "
+                                             "against its Numba Dormand-Prince peer")
     ap.add_argument("--law", default="nttc", choices=("nttc", "rc"))
     ap.add_argument("--single-t-final", type=float, default=200.0, help="single-trajectory horizon, s (0: skip)")
     ap.add_argument("--seeds", type=int, nargs="*", default=[64, 256], help="batch sizes of the batched rows")
