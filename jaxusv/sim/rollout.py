@@ -389,6 +389,21 @@ def checkpoint_for(s: Settings, batch: int, budget: int = STEP_CARRY_BUDGET) -> 
     return "steps" if s.n_steps * batch * carry_bytes(s) <= budget else "blocks"
 
 
+def _batched_as(key, tree):
+    """``tree`` with the same values, batched wherever ``key`` is (under ``jax.vmap``).
+
+    ``lax.scan``'s batching rule batches its body again until the batched leaves of the
+    carry are a fixed point; a carry that starts unbatched and is batched after one step (the
+    plant state, once it has met the wave noise) costs a second pass at every level of the
+    nested scans below (blocks, chunks, steps).  Batched like the key from the start, each
+    body is batched once.  A select between two equal operands: the same bits."""
+    if key is None:
+        return tree
+    w0, _ = rng.key_words(key)
+    same = w0 == w0
+    return jax.tree_util.tree_map(lambda x: jnp.where(same, x, x), tree)
+
+
 def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Rollout:
     """Simulate one trajectory.  ``key`` seeds the wave noise (unused without waves).
 
@@ -412,9 +427,10 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
     p = cast(p, s.dtype)
     wave_model = wv.discretise(p.waves, s.dt * s.wave_hold) if s.waves else None  # expm: not traced without waves
     p = _components(p)
-    key = rng.key_words(key) if s.waves else key
     state = _hold(s, p, jnp.asarray(0), initial_state(s, p))
     acc = mt.init_accumulator(s.dtype, timed=s.adaptive)
+    state, acc = _batched_as(key, (state, acc))
+    key = rng.key_words(key) if s.waves else key
     # A block of B steps is a scan over chunks of g = gcd(B, R) steps, sampled at each
     # chunk start; every (R / g)-th sample lies on the record grid k = 0, R, 2R, ...
     B, R = s.block, s.record_every
