@@ -389,6 +389,22 @@ def checkpoint_for(s: Settings, batch: int, budget: int = STEP_CARRY_BUDGET) -> 
     return "steps" if s.n_steps * batch * carry_bytes(s) <= budget else "blocks"
 
 
+@jax.custom_jvp
+def _tangent_like(tree, p):
+    """``tree`` itself; differentiated with respect to ``p``, its tangent is an explicit zero
+    where it would be a symbolic one.
+
+    ``lax.scan``'s JVP and partial-evaluation rules, like its batching rule, process the body
+    again until the carry leaves with a nonzero tangent are a fixed point; the initial state
+    does not depend on the gains, so without this each nested scan is differentiated twice."""
+    return tree
+
+
+@_tangent_like.defjvp
+def _tangent_like_jvp(primals, tangents):
+    return primals[0], tangents[0]
+
+
 def _batched_as(key, tree):
     """``tree`` with the same values, batched wherever ``key`` is (under ``jax.vmap``).
 
@@ -429,7 +445,7 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
     p = _components(p)
     state = _hold(s, p, jnp.asarray(0), initial_state(s, p))
     acc = mt.init_accumulator(s.dtype, timed=s.adaptive)
-    state, acc = _batched_as(key, (state, acc))
+    state, acc = _tangent_like(_batched_as(key, (state, acc)), p)
     key = rng.key_words(key) if s.waves else key
     # A block of B steps is a scan over chunks of g = gcd(B, R) steps, sampled at each
     # chunk start; every (R / g)-th sample lies on the record grid k = 0, R, 2R, ...
