@@ -405,18 +405,15 @@ def _tangent_like_jvp(primals, tangents):
     return primals[0], tangents[0]
 
 
-def _batched_as(key, tree):
-    """``tree`` with the same values, batched wherever ``key`` is (under ``jax.vmap``).
+def _batched_as(like, tree):
+    """``tree`` with the same values, batched wherever the array ``like`` is (under ``jax.vmap``).
 
     ``lax.scan``'s batching rule batches its body again until the batched leaves of the
     carry are a fixed point; a carry that starts unbatched and is batched after one step (the
     plant state, once it has met the wave noise) costs a second pass at every level of the
     nested scans below (blocks, chunks, steps).  Batched like the key from the start, each
     body is batched once.  A select between two equal operands: the same bits."""
-    if key is None:
-        return tree
-    w0, _ = rng.key_words(key)
-    same = w0 == w0
+    same = like == like
     return jax.tree_util.tree_map(lambda x: jnp.where(same, x, x), tree)
 
 
@@ -443,10 +440,12 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
     p = cast(p, s.dtype)
     wave_model = wv.discretise(p.waves, s.dt * s.wave_hold) if s.waves else None  # expm: not traced without waves
     p = _components(p)
-    state = _hold(s, p, jnp.asarray(0), initial_state(s, p))
-    acc = mt.init_accumulator(s.dtype, timed=s.adaptive)
-    state, acc = _tangent_like(_batched_as(key, (state, acc)), p)
-    key = rng.key_words(key) if s.waves else key
+    words = None if key is None else rng.key_words(key)
+    carry = (_hold(s, p, jnp.asarray(0), initial_state(s, p)), mt.init_accumulator(s.dtype, timed=s.adaptive))
+    if words is not None:  # the trajectory's key: batched under vmap
+        carry = _batched_as(words[0], carry)
+    state, acc = _tangent_like(carry, p)
+    key = words if s.waves else key
     # A block of B steps is a scan over chunks of g = gcd(B, R) steps, sampled at each
     # chunk start; every (R / g)-th sample lies on the record grid k = 0, R, 2R, ...
     B, R = s.block, s.record_every
