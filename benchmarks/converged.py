@@ -3,7 +3,7 @@ Numba Dormand-Prince peer (:mod:`benchmarks.numba_dopri5`: same model, pair, tol
 PI controller, hold grid and wave noise), and against the 5 ms fixed step, in one process
 on one machine.
 
-    python -m benchmarks.converged                       # the full sizes below (an hour on 2 cores)
+    python -m benchmarks.converged                       # the full sizes below (32 min on 2 quiet cores)
     python -m benchmarks.converged --single-t-final 10 --seeds 64 --horizons 10 --no-fixed
     python -m benchmarks.converged --fixed-only --seeds 8 --t-final 200   # adaptive / 5 ms RK4 only
 
