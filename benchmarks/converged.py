@@ -14,8 +14,9 @@ i of seed 0; the peer computes the same normals):
   rollout (record on, as ``simulate`` runs it) against the peer's one-thread loop; wall,
   compile (apart), the jaxusv / peer ratio;
 * **batched** (``--seeds`` x ``--horizons``, default 64 and 256 seeds, 10 s and 200 s):
-  jaxusv's vmapped batch (``--lane`` trajectories a lane group, default all, the batch
-  split over the CPU devices as the Monte Carlo engine does) against the peer's ``prange``
+  jaxusv's vmapped batch (``--lane`` trajectories a lane group, default the Monte Carlo
+  engine's for the adaptive integrator, 64, or the batch per device where that is fewer; the
+  batch split over the CPU devices as the engine does) against the peer's ``prange``
   over trajectories; wall, process CPU seconds, trajectories per CPU second (throughput
   per core) and the jaxusv / peer ratio of it;
 * per row: vector-field evaluations per trajectory (6 a Dormand-Prince attempt + 1 at each
@@ -42,6 +43,7 @@ import statistics
 import time
 
 from jaxusv import xla_flags
+from jaxusv.montecarlo import ADAPTIVE_LANE
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENARIO = os.path.join(ROOT, "sweeps", "paper_waves.toml")
@@ -164,7 +166,8 @@ def jax_single(law: str, t_final: float, repeat: int, record: bool = True) -> di
 
 def jax_batched(law: str, t_final: float, seeds: int, repeat: int, lane: int | None = None) -> dict:
     """``seeds`` trajectories as the Monte Carlo engine runs them: vmapped lanes of ``lane``
-    trajectories (default: the whole batch per device), the lane groups of each device one
+    trajectories (default: ``montecarlo.lane``'s for the adaptive integrator, or the batch per
+    device where that is fewer), the lane groups of each device one
     after the other (``lax.map``), the devices side by side (``shard_map``, one program per
     device); wall and process CPU time of the run (compile apart).
 
@@ -183,7 +186,7 @@ def jax_batched(law: str, t_final: float, seeds: int, repeat: int, lane: int | N
     s = dataclasses.replace(s, lane_axis="lanes")
     keys = keys_for(0, np.arange(seeds))
     per_dev = -(-seeds // len(jax.local_devices()))
-    lane = min(lane or per_dev, per_dev)
+    lane = min(lane or ADAPTIVE_LANE, per_dev)
     groups = -(-seeds // lane)
     devices = devices_for(groups)
     n_dev = len(devices)
@@ -338,7 +341,8 @@ def main(argv=None) -> None:
     ap.add_argument("--single-t-final", type=float, default=200.0, help="single-trajectory horizon, s (0: skip)")
     ap.add_argument("--seeds", type=int, nargs="*", default=[64, 256], help="batch sizes of the batched rows")
     ap.add_argument("--horizons", type=float, nargs="*", default=[10.0, 200.0], help="horizons of the batched rows, s")
-    ap.add_argument("--lane", type=int, default=None, help="jaxusv lane width (default: the batch per device)")
+    ap.add_argument("--lane", type=int, default=None, help="jaxusv lane width (default: the Monte Carlo engine's for the adaptive integrator, "
+                    "or the batch per device where that is fewer)")
     ap.add_argument("--threads", type=int, default=None, help="Numba threads (default: all cores)")
     ap.add_argument("--repeat", type=int, default=1, help="timed runs per measurement (median)")
     ap.add_argument("--no-fixed", action="store_true", help="skip the adaptive vs 5 ms RK4 comparison")

@@ -92,6 +92,39 @@ def test_defaults_and_layout():
     assert plan.jobs()[-1].name == "nttc-record.npz"
 
 
+def test_an_unset_lane_goes_by_the_integrator():
+    """Unset, the lane is 64 for the adaptive integrator and 256 for a fixed step, and the plan's
+    config records the lane it resolved to (the fingerprint and the manifest are made from it)."""
+    adaptive = {"simulation": {"t_final": 1.0}, "montecarlo": {}}
+    for raw, lane in ((adaptive, mc.ADAPTIVE_LANE), (cfg_with().raw, mc.FIXED_STEP_LANE)):
+        plan = mc.make_plan(load_config(raw))
+        assert plan.mc.lane == lane and plan.cfg.to_dict()["montecarlo"]["lane"] == lane
+    assert mc.make_plan(load_config({**adaptive, "montecarlo": {"lane": 8}})).mc.lane == 8
+    assert (mc.ADAPTIVE_LANE, mc.FIXED_STEP_LANE) == (64, 256)
+
+
+def test_a_run_made_at_lane_256_with_the_lane_unset_resumes_at_256(tmp_path):
+    """An adaptive run whose config left the lane unset when every run's default was 256: its
+    manifest records lane 256 in the resolved config and none in the raw one.  Resuming from the
+    manifest runs lane 256 (the same fingerprint, the same bits); resuming with the config, which
+    now resolves to lane 64, is refused in one line naming the lane."""
+    raw = {"simulation": {"t_final": 1.0}, "montecarlo": {"seeds": 2}}
+    out = tmp_path / "old"
+    old = mc.make_plan(load_config({**raw, "montecarlo": {"seeds": 2, "lane": 256}}))
+    mc.prepare(out, old)
+    man = json.loads((out / "run.json").read_text())
+    del man["raw_config"]["montecarlo"]["lane"]  # the raw config as such a run wrote it
+    (out / "run.json").write_text(json.dumps(man))
+    again = mc.make_plan(mc.config_from_manifest(out))
+    assert again.mc.lane == 256 and again.fingerprint == old.fingerprint
+    mc.prepare(out, again, resume=True)
+    with pytest.raises(OutputError, match=r"written with montecarlo.lane = 256 and this config runs lane 64"):
+        mc.prepare(out, mc.make_plan(load_config(raw)), resume=True)
+    new = mc.make_plan(load_config(raw))  # a run made now: lane 64, and resumed at 64
+    mc.prepare(tmp_path / "new", new)
+    assert mc.make_plan(mc.config_from_manifest(tmp_path / "new")).fingerprint == new.fingerprint
+
+
 def test_chunk_size_rounds_up_to_lane():
     plan = mc.make_plan(cfg_with({"seeds": 30, "chunk_size": 10, "lane": 8}))
     assert plan.chunk_size == 16

@@ -24,7 +24,7 @@ the number of devices or processes (see docs/development/architecture.md, "lane 
 from __future__ import annotations
 
 from .engine import Engine, Tables, compiled, compute, kernel, tables, trajectory_inputs
-from .keys import GAIN_KEYS, PERTURBATION_STREAM, MonteCarloKeys, level_label
+from .keys import ADAPTIVE_LANE, FIXED_STEP_LANE, GAIN_KEYS, PERTURBATION_STREAM, MonteCarloKeys, level_label
 from .plan import (MAX_TRAJECTORIES, NORMAL_CHECK_SIGMAS, GainSet, Job, LawPlan, Plan, fingerprint, gain_sets,
                    make_plan)
 from .result import AXES, FLAGS, MonteCarloResult, load, summarise
@@ -36,5 +36,6 @@ __all__ = ["run", "load", "make_plan", "MonteCarlo", "MonteCarloKeys", "SECTIONS
            "GainSet", "Job",
            "Engine", "Tables", "tables", "trajectory_inputs", "kernel", "compiled", "compute", "gain_sets",
            "fingerprint", "prepare", "missing", "merge", "summarise", "read_manifest", "config_from_manifest",
-           "level_label", "AXES", "FLAGS", "GAIN_KEYS", "PERTURBATION_STREAM", "MAX_TRAJECTORIES",
+           "level_label", "AXES", "FLAGS", "GAIN_KEYS", "PERTURBATION_STREAM", "ADAPTIVE_LANE", "FIXED_STEP_LANE",
+           "MAX_TRAJECTORIES",
            "NORMAL_CHECK_SIGMAS", "MANIFEST", "CHUNKS"]

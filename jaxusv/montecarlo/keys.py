@@ -16,6 +16,7 @@ import numpy as np
 from ..config import BUILTIN_LAWS, Controller
 from ..model import vessel as vs
 from ..model.control import Gains
+from ..sim import integrators
 from ..validate import INT32_MAX, INT64_MAX, ConfigError, check_number
 
 #: [controller] keys a gain set of a built-in law may vary: the law (it groups the sets by law) and every
@@ -27,6 +28,13 @@ KERNEL_KEYS = tuple(f.name for f in dataclasses.fields(Controller) if f.name not
 LAWS = BUILTIN_LAWS
 #: fold_in data of the perturbation stream (wave keys use the seed indices below it).
 PERTURBATION_STREAM = 2**31 - 1
+#: ``montecarlo.lane`` when unset, by the run's integrator.  A fixed step vectorises best in the
+#: widest block.  The adaptive step works on seven stages of the state, its error estimate and the
+#: step-size controller, and its cost per evaluation grows past 64 lanes: on a 2-core AMD EPYC,
+#: 256 seeds x 10 s of the Table 2 scenario cost 206 ns an evaluation at lane 64, 213 at lane 32 and
+#: 272 at lane 128 (docs/results/benchmarks.md, "The lane at 256 seeds").
+FIXED_STEP_LANE = 256
+ADAPTIVE_LANE = 64
 
 
 def _laws(where, value) -> tuple:
@@ -126,8 +134,16 @@ class MonteCarloKeys:
     grid: Mapping = field(default_factory=dict, metadata={"help": "product of value lists over the gain-set keys (last key varies fastest), placed after gains", "type": "table of lists", "allowed": "keys: " + ", ".join(GAIN_KEYS) + "; for a user law, its param names", "parse": _grid})
     chunk_size: int = _key(4096, "trajectories per chunk file, rounded up to a multiple of lane", minimum=1, maximum=INT32_MAX)  # an index of int32 arrays
     # bounded far below an int64 by the block's memory (plan.MAX_BLOCK_BYTES)
-    lane: int = _key(256, "trajectories per vmapped block and device, the compiled unit (fixed for bitwise determinism)", minimum=1)
+    lane: Optional[int] = _key(None, f"trajectories per vmapped block and device, the compiled unit (fixed for bitwise determinism); unset: {ADAPTIVE_LANE} with the adaptive integrator, {FIXED_STEP_LANE} with a fixed step", minimum=1)
     record: int = _key(0, "the first N trajectories of each law keep full time series", nonnegative=True, maximum=INT32_MAX)
+
+    def resolved(self, integrator) -> "MonteCarloKeys":
+        """These keys with ``lane`` set: given, or the default for ``integrator`` (a run's
+        :meth:`jaxusv.config.Config.integrator`)."""
+        if self.lane is not None:
+            return self
+        adaptive = isinstance(integrator, integrators.Adaptive)
+        return dataclasses.replace(self, lane=ADAPTIVE_LANE if adaptive else FIXED_STEP_LANE)
 
     def user_keys(self) -> set:
         """Gain-set keys that are not built-in gains: a user law's param names."""

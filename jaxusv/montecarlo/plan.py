@@ -23,7 +23,7 @@ from ..sim.scenario import gains as scenario_gains
 from ..sim.scenario import params as scenario_params
 from ..sim.scenario import resolve_law
 from ..sim.scenario import settings as scenario_settings
-from .keys import GAIN_KEYS, MonteCarloKeys
+from .keys import FIXED_STEP_LANE, GAIN_KEYS, MonteCarloKeys
 
 #: Normal draws are bounded at this many standard deviations for the stability check.
 NORMAL_CHECK_SIGMAS = 4.0
@@ -254,6 +254,13 @@ def make_plan(cfg: Config, mc: Optional[MonteCarloKeys] = None, law_fn: Optional
     cfg = cfg.with_sections({"montecarlo": MonteCarloKeys})  # a table loaded unparsed: parsed here, checked below
     mc = mc if mc is not None else cfg.extra.get("montecarlo", MonteCarloKeys())
     base = _base_config(cfg)
+    # The lane the run is compiled with, given or the integrator's default.  The resolved section is
+    # the config's, so the fingerprint and the manifest record the lane the results are made with; a
+    # config without [montecarlo] at lane 256 (every run's lane before the default went by integrator)
+    # keeps the identity it had, so its runs still resume.
+    mc = mc.resolved(base.integrator())
+    if "montecarlo" in cfg.extra or mc.lane != FIXED_STEP_LANE:
+        cfg = dataclasses.replace(cfg, extra={**cfg.extra, "montecarlo": mc})
     user = None
     if law is not None or law_fn is not None or base.controller.law not in BUILTIN_LAWS:
         user = resolve_law(base, law, law_fn)

@@ -9,6 +9,7 @@ put in its place), and the merge refuses it with one line naming the file.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import shutil
@@ -22,6 +23,7 @@ from .. import io
 from ..config import Config
 from ..sim.metrics import Metrics
 from ..sim.simulate import RECORD_FIELDS
+from .keys import FIXED_STEP_LANE
 from .plan import Job, LawPlan, Plan
 from .result import AXES, MonteCarloResult, summarise
 from .section import level_label
@@ -52,14 +54,32 @@ def read_manifest(out: Path) -> dict:
 def check_manifest(out: Path, plan: Plan) -> None:
     """Refuse to resume ``out`` with a plan other than the one its manifest records."""
     man = read_manifest(out)
+    lane = _recorded_lane(man)
+    if man["fingerprint"] != plan.fingerprint and lane != plan.mc.lane:
+        raise io.OutputError(f"--resume {out}: the run was written with montecarlo.lane = {lane} and this config "
+                             f"runs lane {plan.mc.lane} (the lane fixes the results' bits); give "
+                             f"montecarlo.lane = {lane}, or resume without a config")
     if man["fingerprint"] != plan.fingerprint:
         raise io.OutputError(f"--resume {out}: the config differs from the run written there "
                              f"(fingerprint {plan.fingerprint} vs {man['fingerprint']}); "
                              "resume with the same config (or none)")
 
 
+def _recorded_lane(man: dict) -> int:
+    """The lane a run was made with: its resolved config's, or 256 where that has no [montecarlo]
+    (a run at lane 256 without the section, whose identity leaves the lane out)."""
+    return man.get("config", {}).get("montecarlo", {}).get("lane", FIXED_STEP_LANE)
+
+
 def config_from_manifest(out: Path) -> Config:
-    return config_mod.load_config(read_manifest(out)["raw_config"])
+    """The config a run was made with, its lane pinned to the recorded one where the run's own
+    config leaves it to the integrator's default, so a resume runs the lane the chunks were made with."""
+    man = read_manifest(out)
+    raw = copy.deepcopy(man["raw_config"])
+    section = raw.get("montecarlo")
+    if isinstance(section, dict) and "lane" not in section and "montecarlo" in man.get("config", {}):
+        section["lane"] = _recorded_lane(man)
+    return config_mod.load_config(raw)
 
 
 #: Entries of a chunk file besides its arrays: the identity the checksum covers, then bookkeeping.
