@@ -28,11 +28,13 @@ KERNEL_KEYS = tuple(f.name for f in dataclasses.fields(Controller) if f.name not
 LAWS = BUILTIN_LAWS
 #: fold_in data of the perturbation stream (wave keys use the seed indices below it).
 PERTURBATION_STREAM = 2**31 - 1
-#: ``montecarlo.lane`` when unset, by the run's integrator.  A fixed step vectorises best in the
-#: widest block.  The adaptive step works on seven stages of the state, its error estimate and the
-#: step-size controller, and its cost per evaluation grows past 64 lanes: on a 2-core AMD EPYC,
-#: 256 seeds x 10 s of the Table 2 scenario cost 206 ns an evaluation at lane 64, 213 at lane 32 and
-#: 272 at lane 128 (docs/results/benchmarks.md, "The lane at 256 seeds").
+#: ``montecarlo.lane`` when unset, by the run's integrator.  Every block runs exactly ``lane``
+#: trajectories a device, a short last block padded with copies, so a run of N trajectories costs
+#: ceil(N / (devices x lane)) whole blocks.  A fixed step is cheap and vectorises best in wide
+#: blocks.  An adaptive run costs some 100x more a trajectory and is usually tens to hundreds of
+#: seeds: at lane 256 on 2 devices, 100 seeds would run 512 lanes, at lane 64 128 of them.  Per
+#: evaluation, 64 and 128 lanes are within the machine's noise of each other (2-core AMD EPYC,
+#: 256 seeds of the Table 2 scenario: docs/results/benchmarks.md, "The lane of adaptive runs").
 FIXED_STEP_LANE = 256
 ADAPTIVE_LANE = 64
 
