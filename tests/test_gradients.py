@@ -91,10 +91,11 @@ def test_gradient_finite_at_los_singularity(grads):
 
 
 def test_pathwise_gradient_explodes_outside_region():
-    """Documents why the Table 2 example tunes with mode = "fd": just outside the region
-    the sampled loop with the paper gains is locally unstable (only saturation bounds it),
-    and the derivative of one trajectory is astronomically large after 2 s, while the
-    smoothed (CRN, h = 0.05) difference quotient of the same batch stays O(1)."""
+    """Why mode "auto" tests every pathwise gradient for explosion and can fall back to
+    differences: without the reference-speed barrier, just outside the region the sampled
+    loop with the paper gains is locally unstable (only saturation bounds it), and the
+    derivative of one trajectory is astronomically large after 2 s, while the smoothed
+    (CRN, h = 0.05) difference quotient of the same batch stays O(1)."""
     pb = _problem("nttc", eta=(-2.3, 0.8, 0.1))
     smp = tu.training_samples(pb, 0)
     r = _grad(pb, pb.space.z0, smp, "forward")
