@@ -99,6 +99,8 @@ def test_an_unset_lane_goes_by_the_integrator():
     for raw, lane in ((adaptive, mc.ADAPTIVE_LANE), (cfg_with().raw, mc.FIXED_STEP_LANE)):
         plan = mc.make_plan(load_config(raw))
         assert plan.mc.lane == lane and plan.cfg.to_dict()["montecarlo"]["lane"] == lane
+        given = mc.make_plan(load_config({**raw, "montecarlo": {**raw["montecarlo"], "lane": lane}}))
+        assert given.fingerprint == plan.fingerprint  # the default given explicitly changes nothing
     assert mc.make_plan(load_config({**adaptive, "montecarlo": {"lane": 8}})).mc.lane == 8
     assert (mc.ADAPTIVE_LANE, mc.FIXED_STEP_LANE) == (64, 256)
 
