@@ -77,7 +77,7 @@ def config_from_manifest(out: Path) -> Config:
     man = read_manifest(out)
     raw = copy.deepcopy(man["raw_config"])
     section = raw.get("montecarlo")
-    if isinstance(section, dict) and "lane" not in section and "montecarlo" in man.get("config", {}):
+    if isinstance(section, dict) and "lane" not in section:
         section["lane"] = _recorded_lane(man)
     return config_mod.load_config(raw)
 
