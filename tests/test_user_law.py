@@ -190,11 +190,12 @@ def test_user_rc_reproduces_rc_through_the_batch():
     assert not np.allclose(builtin.rms_tau[0], builtin.rms_tau[1])  # two different gain sets
 
 
-def _cost(cfg, law=None):
+def _cost(cfg, law=None, checkpoint=False):
     s, p = build(cfg, record=False, law=law)
 
     def cost(beta):
-        m = jaxusv.sim.rollout.rollout(s, p._replace(gains=set_param(p.gains, "beta", beta)), jax.random.key(0)).metrics
+        m = jaxusv.sim.rollout.rollout(s, p._replace(gains=set_param(p.gains, "beta", beta)), jax.random.key(0),
+                                       checkpoint=checkpoint).metrics
         return jnp.sum(m.rms_tau ** 2)
     return cost, jnp.asarray(get_param(p.gains, "beta"))
 
@@ -203,9 +204,11 @@ def test_reverse_gradient_through_a_user_law_matches_the_builtin():
     """Reverse mode through the user Law's params equals forward mode through the built-in
     RC's gains: two implementations and two evaluation orders of one derivative (forward mode
     costs a fraction of reverse mode to trace and compile; the built-in's reverse against
-    forward mode is tests/test_gradients.py's)."""
+    forward mode is tests/test_gradients.py's).  Reverse mode rematerialises step by step, as tuning
+    does (``checkpoint="steps"``): the schedules agree (test_gradients.py), and this one compiles in
+    about half the time of no rematerialisation."""
     cfg = load_config(None, {**BASE, "simulation.t_final": 0.5})
-    cost_user, beta = _cost(cfg, rc_for(cfg))
+    cost_user, beta = _cost(cfg, rc_for(cfg), checkpoint="steps")
     cost_rc, _ = _cost(cfg)
     value, grad = jax.jit(jax.value_and_grad(cost_user))(beta)
     grad_rc, value_rc = jax.jit(jax.jacfwd(lambda b: (cost_rc(b),) * 2, has_aux=True))(beta)  # one forward pass
