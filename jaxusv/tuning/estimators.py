@@ -154,6 +154,9 @@ def _terms(settings: Settings, Z: Gains, anchor: Gains, base: Params, smp: Sampl
 
 def check(pb: Problem, zs, smp: Samples) -> list:
     """Forward-only summaries ({"cost", "input", "region", "n_diverged", "keep"}) of the coordinate pytrees ``zs``
-    on the batch ``smp`` (common random numbers): the region-keeping reference and the final check."""
-    t = _terms(pb.settings, stack(zs), pb.space.anchor, pb.base, smp, pb.weights)
-    return [_summary(jax.tree_util.tree_map(lambda x: x[i], t)) for i in range(len(zs))]
+    on the batch ``smp`` (common random numbers): the region-keeping reference and the final check.
+    One gain set a call, so that every check of a run is one compiled program (and a gain set's
+    summary does not depend on the others checked with it)."""
+    return [_summary(jax.tree_util.tree_map(lambda x: x[0], _terms(pb.settings, stack([z]), pb.space.anchor,
+                                                                     pb.base, smp, pb.weights)))
+            for z in zs]
