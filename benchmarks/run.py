@@ -134,7 +134,7 @@ def run_bench(cfg: Config | None = None, batches=DEFAULT_BATCHES, t_final: float
 
     if recompile:
         say("jax: recompilation check (numeric config changes) ...")
-        res["recompilation"] = recompilation_check(cfg, min(batches))
+        res["recompilation"] = recompilation_check(cfg, min(batches), lane)
         lap("recompilation")
 
     if not grad:
