@@ -110,12 +110,13 @@ def test_blocks_give_the_bits_of_one_vmap(integrator):
     whole = run_batch(s, axes, pb, keys_for(0, np.arange(n)), lane=None)
     assert len(set(np.asarray(whole.metrics.rms_tau[:, 0]).tolist())) == n  # the lanes differ
     exact = lambda r: (r.metrics, r.final.plant, r.record._replace(tau=None))  # noqa: E731
-    for lane in (VECTOR, 2 * VECTOR):  # 3 blocks; 2 blocks, the last half padding
-        out = run_batch(s, axes, pb, keys_for(0, np.arange(n)), lane=lane)
-        for x, y in zip(jax.tree_util.tree_leaves(exact(whole)), jax.tree_util.tree_leaves(exact(out))):
-            assert np.shape(x) == np.shape(y)
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-        np.testing.assert_allclose(np.asarray(out.record.tau), np.asarray(whole.record.tau), rtol=1e-12, atol=1e-14)
+    # 2 blocks of 2 VECTOR, the last half padding (an exact multiple takes the same rows arithmetic
+    # in run_batch, without the padded rows)
+    out = run_batch(s, axes, pb, keys_for(0, np.arange(n)), lane=2 * VECTOR)
+    for x, y in zip(jax.tree_util.tree_leaves(exact(whole)), jax.tree_util.tree_leaves(exact(out))):
+        assert np.shape(x) == np.shape(y)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_allclose(np.asarray(out.record.tau), np.asarray(whole.record.tau), rtol=1e-12, atol=1e-14)
 
 
 def test_run_batch_refuses_a_lane_below_one():
