@@ -208,9 +208,10 @@ def test_explosion_test_falls_back_without_the_barrier():
 
 
 def test_reverse_mode_step_lowers_the_cost():
-    """Reverse-mode tuning of all 7 gains on a short Table 2 scenario: one projected SGD step lowers
-    the batch-mean cost on the batch it was computed on (common random numbers)."""
-    pb = _table2(**SHORT, **{"tuning.mode": "reverse", "tuning.iterations": 1, "tuning.optimizer": "sgd",
+    """Reverse-mode tuning of all 7 gains on the problem of the fixture ``grads`` (its reverse pass is
+    the same program): one projected SGD step lowers the batch-mean cost on the batch it was computed
+    on (common random numbers)."""
+    pb = _problem("nttc", **{"tuning.mode": "reverse", "tuning.iterations": 1, "tuning.optimizer": "sgd",
                              "tuning.learning_rate": 0.02, "tuning.schedule": "constant"})
     res = tu.optimise(pb)
     (h,) = res.history
