@@ -423,7 +423,8 @@ def rollout(s: Settings, p: Params, key, checkpoint: bool | str = False) -> Roll
     ``checkpoint`` (reverse mode; forward results are the same):
 
     * ``False``: no rematerialisation -- the backward pass stores every step's
-      residuals (thousands of values a step).
+      residuals (thousands of values a step), and its reverse program is the slowest of
+      the three to compile: to differentiate, pass what :func:`checkpoint_for` chooses.
     * ``True`` or ``"blocks"``: each block of ``settings.block`` steps is rematerialised
       and so is each step inside a block, so memory grows with N / block + block
       carries, not N steps of residuals.  Cost: the forward pass, the block
