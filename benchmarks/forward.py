@@ -121,15 +121,15 @@ def jax_forward(cfg: Config, n: int, repeats: int, seed: int = 0, lane: int | No
 def recompilation_check(cfg: Config, n: int = 4, lane: int | None = batch.LANE) -> dict:
     """Call run_batch on cfg, then on cfg with NUMERIC_CHANGES: the second call must neither
     trace nor compile (counted by :func:`compile_events`).  The inputs are placed as
-    :func:`jax_forward` places them, so at its batch and lane the first call is the benchmarked
-    kernel (loaded from the persistent cache when one is on)."""
+    :func:`jax_forward` places them, so at its batch and lane the first call runs the kernel
+    that :func:`jax_forward` already compiled in this process, not a program of its own."""
     s, p = scenario.build(cfg, record=False)
     axes = batch.shared_axes(p)
     p, keys = batch.shard(p, batch.keys_for(0, np.arange(n)))
     out0 = jax.block_until_ready(batch.run_batch(s, axes, p, keys, lane=lane))
     cfg2 = cfg.updated(NUMERIC_CHANGES)
     s2, p2 = scenario.build(cfg2, record=False)
-    p2 = batch.shard(p2, keys)[0]
+    p2 = batch.shard(p2, keys)[0]  # replicated on the same mesh (the keys are already placed)
     with compile_events() as counts:
         out = jax.block_until_ready(batch.run_batch(s2, batch.shared_axes(p2), p2, keys, lane=lane))
     return {"changed": sorted(NUMERIC_CHANGES), "settings_equal": s == s2, **counts,

@@ -205,8 +205,8 @@ def test_reverse_gradient_through_a_user_law_matches_the_builtin():
     RC's gains: two implementations and two evaluation orders of one derivative (forward mode
     costs a fraction of reverse mode to trace and compile; the built-in's reverse against
     forward mode is tests/test_gradients.py's).  Reverse mode rematerialises step by step, as tuning
-    does (``checkpoint="steps"``): the schedules agree (test_gradients.py), and this one compiles in
-    about half the time of no rematerialisation."""
+    does (``checkpoint="steps"``): the schedules agree (test_gradients.py), and this one is the
+    cheaper to compile."""
     cfg = load_config(None, {**BASE, "simulation.t_final": 0.5})
     cost_user, beta = _cost(cfg, rc_for(cfg), checkpoint="steps")
     cost_rc, _ = _cost(cfg)

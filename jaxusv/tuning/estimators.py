@@ -157,6 +157,8 @@ def check(pb: Problem, zs, smp: Samples) -> list:
     on the batch ``smp`` (common random numbers): the region-keeping reference and the final check.
     One gain set a call, so that every check of a run is one compiled program (and a gain set's
     summary does not depend on the others checked with it)."""
-    return [_summary(jax.tree_util.tree_map(lambda x: x[0], _terms(pb.settings, stack([z]), pb.space.anchor,
-                                                                     pb.base, smp, pb.weights)))
-            for z in zs]
+    out = []
+    for z in zs:
+        t = _terms(pb.settings, stack([z]), pb.space.anchor, pb.base, smp, pb.weights)
+        out.append(_summary(jax.tree_util.tree_map(lambda x: x[0], t)))
+    return out
